@@ -1,1 +1,15 @@
-__version__ = '0.1.0'
+"""Energy-Based Prioritization of hindsight experience (Zhao & Tresp, CoRL 2018) for TorchRL."""
+
+from torchrl_ebp.energy import quaternion_to_euler, trajectory_energy, transition_energy
+from torchrl_ebp.presets import energy_preset
+from torchrl_ebp.transforms import TrajectoryEnergy
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "TrajectoryEnergy",
+    "energy_preset",
+    "quaternion_to_euler",
+    "trajectory_energy",
+    "transition_energy",
+]

@@ -1,0 +1,154 @@
+"""Hand-computed cases and bad input for the functional energy core (SPEC §1)."""
+
+import math
+
+import pytest
+import torch
+
+from torchrl_ebp import quaternion_to_euler, trajectory_energy, transition_energy
+from torchrl_ebp.energy import energy_step
+
+DT, G = 0.04, 9.81
+DTYPES = [torch.float32, torch.float64]
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+def positions(z, dtype=torch.float64, device="cpu"):
+    """[T+1, 3] states at x = y = 0 and heights z."""
+    z = torch.as_tensor(z, dtype=dtype, device=device)
+    return torch.stack([torch.zeros_like(z), torch.zeros_like(z), z], -1)
+
+
+def spin_about_z(omega, steps, start=0.0, dtype=torch.float64):
+    """[steps+1, 7] states at rest in position, spinning about z by omega rad per step."""
+    angle = start + omega * torch.arange(steps + 1, dtype=dtype)
+    quat = torch.stack(
+        [torch.cos(angle / 2), torch.zeros_like(angle), torch.zeros_like(angle), torch.sin(angle / 2)],
+        -1,
+    )
+    return torch.cat([torch.zeros(steps + 1, 3, dtype=dtype) + 0.4, quat], -1)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("device", DEVICES)
+def test_object_at_rest_has_zero_energy(dtype, device):
+    ag = positions([0.42] * 11, dtype, device)
+    e = transition_energy(ag, dt=DT)
+    assert e.shape == (10,) and e.dtype == dtype and e.device.type == device
+    assert torch.equal(e, torch.zeros_like(e))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_lift_at_constant_speed(dtype):
+    c, T = 0.002, 20  # rise per step
+    ag = positions([0.4 + c * t for t in range(T + 1)], dtype)
+    e = transition_energy(ag, dt=DT)
+    kinetic = c**2 / (2 * DT**2)  # from rest to speed c/dt in the first step, constant after
+    expected = torch.full((T,), G * c, dtype=torch.float64)
+    expected[0] += kinetic
+    torch.testing.assert_close(e, expected.to(dtype))
+    torch.testing.assert_close(
+        trajectory_energy(ag, dt=DT), torch.tensor(T * G * c + kinetic, dtype=dtype)
+    )
+
+
+def test_drop_clips_negative_transitions_to_zero():
+    c = 0.001  # the first step's kinetic gain (3.1e-4) is below the potential loss (9.8e-3)
+    ag = positions([0.6 - c * t for t in range(16)])
+    assert torch.equal(transition_energy(ag, dt=DT), torch.zeros(15, dtype=torch.float64))
+
+
+def test_clip_saturates_at_clip_max():
+    ag = positions([0.4 + 0.05 * t for t in range(6)])  # each step gains 9.81 * 0.05 ≈ 0.49 + kinetic
+    e = transition_energy(ag, dt=DT, clip_max=0.3)
+    assert torch.equal(e, torch.full((5,), 0.3, dtype=torch.float64))
+    assert trajectory_energy(ag, dt=DT, clip_max=0.3).item() == pytest.approx(1.5)
+
+
+def test_constant_spin_about_z_gains_rotational_energy_once():
+    omega, T = 0.1, 12
+    e = transition_energy(spin_about_z(omega, T), quat=slice(3, 7), dt=DT)
+    expected = torch.zeros(T, dtype=torch.float64)
+    expected[0] = omega**2 / (2 * DT**2)  # I_z = 1: from rest to omega/dt, constant after
+    torch.testing.assert_close(e, expected)
+
+
+def test_yaw_crossing_pi_wrap_on_small_wrap_off_huge_but_clipped():
+    omega, T = 0.05, 12  # 0.78 of rotational energy, under the clip
+    crossing = spin_about_z(omega, T, start=math.pi - 0.45)  # psi goes 3.1 -> -3.1 mid-way
+    psi = quaternion_to_euler(crossing[:, 3:7])[:, 2]
+    assert (psi.diff() < -math.pi).any(), "the test trajectory must cross ±pi"
+    kwargs = dict(quat=slice(3, 7), dt=DT, clip_max=2.5)
+    wrapped = transition_energy(crossing, **kwargs)
+    torch.testing.assert_close(wrapped, transition_energy(spin_about_z(omega, T), **kwargs))
+    unwrapped = transition_energy(crossing, wrap_angles=False, **kwargs)
+    assert unwrapped.max().item() == 2.5  # a ~2pi "rotation" in one step, hidden by the clip only
+    assert trajectory_energy(crossing, wrap_angles=False, **kwargs) > 2 * trajectory_energy(
+        crossing, **kwargs
+    )
+
+
+def test_q_and_minus_q_give_the_same_energy():
+    torch.manual_seed(0)
+    ag = torch.cat([torch.rand(30, 3), torch.randn(30, 4)], -1).double()
+    flipped = ag.clone()
+    flipped[:, 3:7] *= torch.where(torch.rand(30, 1) < 0.5, -1.0, 1.0).double()
+    kwargs = dict(quat=slice(3, 7), dt=DT)
+    torch.testing.assert_close(transition_energy(ag, **kwargs), transition_energy(flipped, **kwargs))
+
+
+def test_quaternion_to_euler_known_angles_and_normalisation():
+    half = math.sqrt(0.5)
+    c8, s8 = math.cos(math.pi / 8), math.sin(math.pi / 8)
+    q = torch.tensor([[1.0, 0, 0, 0], [half, half, 0, 0], [c8, 0, s8, 0], [2 * half, 0, 0, 2 * half]])
+    expected = torch.tensor([[0, 0, 0], [math.pi / 2, 0, 0], [0, math.pi / 4, 0], [0, 0, math.pi / 2]])
+    torch.testing.assert_close(quaternion_to_euler(q), expected)
+    # asin argument is clamped: a slightly non-unit input never produces NaN
+    assert torch.isfinite(quaternion_to_euler(torch.tensor([half, 0, half + 1e-7, 0]))).all()
+
+
+def test_batched_leading_dims_match_per_trajectory():
+    torch.manual_seed(1)
+    ag = torch.rand(4, 3, 9, 7, dtype=torch.float64)
+    kwargs = dict(quat=slice(3, 7), dt=DT, clip_max=2.5)
+    batched = transition_energy(ag, **kwargs)
+    assert batched.shape == (4, 3, 8)
+    torch.testing.assert_close(batched[2, 1], transition_energy(ag[2, 1], **kwargs))
+
+
+def test_energy_step_streams_the_same_numbers():
+    torch.manual_seed(2)
+    ag = torch.rand(11, 7, dtype=torch.float64)
+    kwargs = dict(quat=slice(3, 7), dt=DT, clip_max=2.5)
+    motion, streamed = torch.zeros((), dtype=torch.float64), []
+    for t in range(10):
+        e, motion = energy_step(ag[t], ag[t + 1], motion, **kwargs)
+        streamed.append(e)
+    torch.testing.assert_close(torch.stack(streamed), transition_energy(ag, **kwargs))
+
+
+def test_differentiable():
+    ag = positions([0.4 + 0.003 * t for t in range(6)]).requires_grad_()
+    trajectory_energy(ag, dt=DT).backward()
+    assert ag.grad is not None and torch.isfinite(ag.grad).all() and ag.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize(
+    "ag, kwargs, match",
+    [
+        (torch.zeros(5, 2), {}, "pos"),
+        (torch.zeros(5, 6), {"quat": slice(3, 7)}, "quat"),
+        (torch.zeros(1, 3), {}, "at least 2 goal states"),
+        (torch.zeros(3), {}, "at least 2 goal states"),
+        (torch.tensor([[0.0, 0, 0], [0, float("nan"), 0]]), {}, "non-finite"),
+        (torch.tensor([[0.0, 0, 0], [0, float("inf"), 0]]), {}, "non-finite"),
+        (torch.zeros(5, 3), {"clip_max": -1.0}, "clip_max"),
+        (torch.zeros(5, 3), {"dt": 0.0}, "dt"),
+        (torch.zeros(5, 3), {"dt": -0.04}, "dt"),
+        (torch.zeros(5, 7), {"quat": slice(3, 6)}, "quat"),
+        (torch.zeros(5, 7), {"pos": slice(0, 2)}, "pos"),
+    ],
+)
+def test_bad_input_raises_value_error_naming_the_argument(ag, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        transition_energy(ag, **kwargs)

@@ -1,0 +1,234 @@
+"""Trajectory energy of achieved goals (SPEC §1, Zhao & Tresp 2018, Method).
+
+Pure tensor functions, batched over any leading dims, CPU or CUDA, float32 or
+float64, differentiable almost everywhere (clip and asin clamp have zero
+gradient where they saturate).
+
+Per state ``s_t`` (the achieved goal, i.e. the object), with position
+``p = s[pos]`` and optional quaternion ``q = s[quat]`` in MuJoCo order (w, x, y, z):
+
+- potential  ``E_p(t) = m g z_t``
+- kinetic    ``E_k(t) = m |p_t - p_{t-1}|^2 / (2 dt^2)``
+- rotational ``E_r(t) = sum_i I_i (Euler_i(t) - Euler_i(t-1))^2 / (2 dt^2)``
+- total      ``E(t) = w_p E_p + w_k E_k + w_r E_r``, with zero velocity before ``s_0``.
+
+The transition energy is ``e_t = clip(E(t+1) - E(t), 0, E_max)`` and the
+trajectory energy their sum. ``w_k E_k + w_r E_r`` of a state is called its
+*motion energy* here: it is the only quantity a streaming computation has to
+carry from one step to the next (see :func:`energy_step`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "quaternion_to_euler",
+    "transition_energy",
+    "trajectory_energy",
+    "energy_step",
+    "check_energy_params",
+]
+
+SliceLike = slice | Sequence[int] | None
+
+
+def quaternion_to_euler(q: Tensor) -> Tensor:
+    """Euler angles (phi, theta, psi) of quaternions by the paper's formulas.
+
+    Args:
+        q: ``[..., 4]`` quaternions in (w, x, y, z) order; normalised first
+            (a zero quaternion maps to zero angles rather than NaN).
+
+    Returns:
+        ``[..., 3]``: ``atan2(2(ab+cd), 1-2(b²+c²))``, ``asin(clamp(2(ac-db), -1, 1))``,
+        ``atan2(2(ad+bc), 1-2(c²+d²))`` with ``q = a + bi + cj + dk``.
+    """
+    if q.shape[-1] != 4:
+        raise ValueError(
+            f"quaternion_to_euler: expected q of shape [..., 4] (w, x, y, z), got {tuple(q.shape)}."
+        )
+    norm = torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    a, b, c, d = (q / norm.clamp_min(torch.finfo(q.dtype).tiny)).unbind(-1)
+    phi = torch.atan2(2 * (a * b + c * d), 1 - 2 * (b * b + c * c))
+    theta = torch.asin((2 * (a * c - d * b)).clamp(-1.0, 1.0))
+    psi = torch.atan2(2 * (a * d + b * c), 1 - 2 * (c * c + d * d))
+    return torch.stack((phi, theta, psi), dim=-1)
+
+
+def _as_slice(value: SliceLike, name: str) -> slice | None:
+    if value is None or isinstance(value, slice):
+        return value
+    if isinstance(value, Sequence) and len(value) == 2 and all(isinstance(v, int) for v in value):
+        return slice(value[0], value[1])
+    raise ValueError(
+        f"{name} must be a slice, a (start, stop) pair of ints or None, got {value!r}."
+    )
+
+
+def check_energy_params(
+    goal_dim: int | None = None,
+    *,
+    pos: SliceLike = slice(0, 3),
+    quat: SliceLike = None,
+    dt: float = 0.04,
+    gravity: float = 9.81,
+    mass: float = 1.0,
+    inertia: Sequence[float] = (1.0, 1.0, 1.0),
+    weights: Sequence[float] = (1.0, 1.0, 1.0),
+    clip_max: float | None = None,
+    wrap_angles: bool = True,
+) -> dict:
+    """Validates the energy keyword arguments and returns them normalised.
+
+    ``pos``/``quat`` become slices; with ``goal_dim`` given, both must fit in it.
+    Raises ``ValueError`` naming the offending argument.
+    """
+    pos, quat = _as_slice(pos, "pos"), _as_slice(quat, "quat")
+    if pos is None:
+        raise ValueError("pos must select the (x, y, z) position, e.g. pos=slice(0, 3).")
+    for name, sl, width in (("pos", pos, 3), ("quat", quat, 4)):
+        if sl is None:
+            continue
+        stop = sl.stop if goal_dim is None or sl.stop is not None else goal_dim
+        if goal_dim is not None and stop is not None and stop > goal_dim:
+            raise ValueError(
+                f"{name}={sl} does not fit an achieved goal of last dim {goal_dim}: the goal is "
+                f"too small for the slices. Pass {name} explicitly (see torchrl_ebp.energy_preset)."
+            )
+        if stop is not None and (sl.start or 0) >= 0 and stop >= 0:
+            got = len(range(sl.start or 0, stop, sl.step or 1))
+            if got != width:
+                what = "x, y, z" if width == 3 else "a quaternion w, x, y, z"
+                raise ValueError(
+                    f"{name}={sl} selects {got} entries of the achieved goal; expected {width} "
+                    f"({what})."
+                )
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a finite positive time step (the env's dt), got {dt!r}.")
+    if clip_max is not None and not (math.isfinite(clip_max) and clip_max >= 0):
+        raise ValueError(f"clip_max must be None or a finite value >= 0, got {clip_max!r}.")
+    inertia, weights = tuple(float(v) for v in inertia), tuple(float(v) for v in weights)
+    if len(inertia) != 3:
+        raise ValueError(f"inertia must be (I_x, I_y, I_z), got {inertia!r}.")
+    if len(weights) != 3:
+        raise ValueError(f"weights must be (potential, kinetic, rotational), got {weights!r}.")
+    return dict(
+        pos=pos, quat=quat, dt=float(dt), gravity=float(gravity), mass=float(mass),
+        inertia=inertia, weights=weights,
+        clip_max=None if clip_max is None else float(clip_max), wrap_angles=bool(wrap_angles),
+    )
+
+
+def _check_finite(x: Tensor, name: str) -> None:
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains non-finite values (NaN or inf).")
+
+
+def _wrap(angle: Tensor) -> Tensor:
+    """Wraps angle differences into (-pi, pi]."""
+    return angle - (2 * math.pi) * torch.ceil((angle - math.pi) / (2 * math.pi))
+
+
+def _potential(ag: Tensor, p: dict) -> Tensor:
+    return p["weights"][0] * p["mass"] * p["gravity"] * ag[..., p["pos"]][..., 2]
+
+
+def _motion(prev_ag: Tensor, ag: Tensor, p: dict) -> Tensor:
+    """``w_k E_k + w_r E_r`` of state ``ag`` reached from ``prev_ag``: ``[...]``."""
+    two_dt2 = 2 * p["dt"] ** 2
+    dpos = ag[..., p["pos"]] - prev_ag[..., p["pos"]]
+    energy = p["weights"][1] * p["mass"] * dpos.square().sum(-1) / two_dt2
+    if p["quat"] is not None:
+        dang = quaternion_to_euler(ag[..., p["quat"]]) - quaternion_to_euler(prev_ag[..., p["quat"]])
+        if p["wrap_angles"]:
+            dang = _wrap(dang)
+        inertia = dang.new_tensor(p["inertia"])
+        energy = energy + p["weights"][2] * (inertia * dang.square()).sum(-1) / two_dt2
+    return energy
+
+
+def _increase(ag: Tensor, next_ag: Tensor, motion: Tensor, next_motion: Tensor, p: dict) -> Tensor:
+    """Clipped energy increase ``clip(E(t+1) - E(t), 0, E_max)``."""
+    delta = (_potential(next_ag, p) - _potential(ag, p)) + (next_motion - motion)
+    return delta.clamp(min=0.0, max=p["clip_max"])
+
+
+def energy_step(
+    achieved_goal: Tensor, next_achieved_goal: Tensor, motion_energy: Tensor, **params
+) -> tuple[Tensor, Tensor]:
+    """One streaming step: the transition energy of ``s_t -> s_{t+1}``.
+
+    Args:
+        achieved_goal: ``[..., D]``, ``s_t``.
+        next_achieved_goal: ``[..., D]``, ``s_{t+1}``.
+        motion_energy: ``[...]``, the motion energy of ``s_t`` (0 at the first state).
+        **params: the keyword arguments of :func:`transition_energy`.
+
+    Returns:
+        ``(e_t, motion energy of s_{t+1})``, both ``[...]``.
+    """
+    p = check_energy_params(achieved_goal.shape[-1], **params)
+    if next_achieved_goal.shape != achieved_goal.shape:
+        raise ValueError(
+            f"next_achieved_goal has shape {tuple(next_achieved_goal.shape)}, "
+            f"expected that of achieved_goal {tuple(achieved_goal.shape)}."
+        )
+    _check_finite(achieved_goal, "achieved_goal")
+    _check_finite(next_achieved_goal, "next_achieved_goal")
+    next_motion = _motion(achieved_goal, next_achieved_goal, p)
+    return _increase(achieved_goal, next_achieved_goal, motion_energy, next_motion, p), next_motion
+
+
+def transition_energy(
+    achieved_goal: Tensor,
+    *,
+    pos: SliceLike = slice(0, 3),
+    quat: SliceLike = None,
+    dt: float = 0.04,
+    gravity: float = 9.81,
+    mass: float = 1.0,
+    inertia: Sequence[float] = (1.0, 1.0, 1.0),
+    weights: Sequence[float] = (1.0, 1.0, 1.0),
+    clip_max: float | None = None,
+    wrap_angles: bool = True,
+) -> Tensor:
+    """Transition energies ``e_t = clip(E(t+1) - E(t), 0, clip_max)`` of a trajectory.
+
+    Args:
+        achieved_goal: ``[..., T+1, D]``, the achieved goals ``s_0 … s_T``.
+        pos: slice of ``D`` holding (x, y, z); z is the height.
+        quat: slice of ``D`` holding a (w, x, y, z) quaternion, or None (no rotation).
+        dt: time between states (the env's ``dt``).
+        gravity, mass, inertia: physical constants (the paper uses m = I = 1).
+        weights: (potential, kinetic, rotational) weights.
+        clip_max: ``E_max``; None clips at 0 only.
+        wrap_angles: wrap Euler differences into (-pi, pi]. The authors' code
+            does not (``False`` reproduces it).
+
+    Returns:
+        ``[..., T]`` transition energies ``e_0 … e_{T-1}``.
+    """
+    p = check_energy_params(
+        achieved_goal.shape[-1], pos=pos, quat=quat, dt=dt, gravity=gravity, mass=mass,
+        inertia=inertia, weights=weights, clip_max=clip_max, wrap_angles=wrap_angles,
+    )
+    if achieved_goal.ndim < 2 or achieved_goal.shape[-2] < 2:
+        raise ValueError(
+            "achieved_goal must be [..., T+1, D] with at least 2 goal states (T >= 1), "
+            f"got shape {tuple(achieved_goal.shape)}."
+        )
+    _check_finite(achieved_goal, "achieved_goal")
+    ag, next_ag = achieved_goal[..., :-1, :], achieved_goal[..., 1:, :]
+    next_motion = _motion(ag, next_ag, p)
+    motion = torch.nn.functional.pad(next_motion[..., :-1], (1, 0))  # zero velocity before s_0
+    return _increase(ag, next_ag, motion, next_motion, p)
+
+
+def trajectory_energy(achieved_goal: Tensor, **params) -> Tensor:
+    """``E_traj = sum_t e_t``: ``[..., T+1, D] -> [...]``. Same keywords as :func:`transition_energy`."""
+    return transition_energy(achieved_goal, **params).sum(-1)
