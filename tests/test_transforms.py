@@ -1,0 +1,214 @@
+"""TrajectoryEnergy: stream == batch == functional on real rollouts, specs, resets, bad input."""
+
+from functools import partial
+
+import gymnasium as gym
+import gymnasium_robotics
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import (
+    Compose,
+    DoubleToFloat,
+    GymEnv,
+    ParallelEnv,
+    SerialEnv,
+    StepCounter,
+    TransformedEnv,
+)
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_ebp import TrajectoryEnergy, energy_preset, transition_energy
+
+gym.register_envs(gymnasium_robotics)
+
+ENVS = ["FetchPickAndPlace-v4", "HandManipulateBlock-v1"]
+ENERGY_KEYS = [("next", "transition_energy"), ("next", "trajectory_energy")]
+
+
+def make_env(env_id, seed=0, double=False):
+    base = GymEnv(env_id)
+    transforms = [] if double else [DoubleToFloat()]
+    env = TransformedEnv(base, Compose(*transforms, TrajectoryEnergy(**energy_preset(env_id, base))))
+    env.set_seed(seed)
+    return env
+
+
+def episodes_of(td):
+    """Splits a single-env rollout into its episodes at ("next", "done")."""
+    ends = td["next", "done"].squeeze(-1).nonzero().squeeze(-1).tolist()
+    bounds = [-1] + ends + ([len(td) - 1] if not ends or ends[-1] != len(td) - 1 else [])
+    return [td[a + 1 : b + 1] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+@pytest.fixture(scope="module", params=ENVS)
+def rollout(request):
+    env_id = request.param
+    env = make_env(env_id)
+    T = env.base_env._env.spec.max_episode_steps
+    return env_id, env.rollout(2 * T + T // 2, break_when_any_done=False)
+
+
+def test_env_transform_specs_pass(rollout):
+    env_id, _ = rollout
+    check_env_specs(make_env(env_id))
+    check_env_specs(make_env(env_id, double=True))
+
+
+def test_stream_equals_functional_on_real_rollouts(rollout):
+    env_id, td = rollout
+    kwargs = energy_preset(env_id)
+    for episode in episodes_of(td):
+        states = torch.cat([episode["achieved_goal"][:1], episode["next", "achieved_goal"]])
+        expected = transition_energy(states, **kwargs)
+        torch.testing.assert_close(episode["next", "transition_energy"].squeeze(-1), expected)
+        torch.testing.assert_close(
+            episode["next", "trajectory_energy"].squeeze(-1), expected.cumsum(0), rtol=1e-5, atol=1e-5
+        )
+    assert td["next", "trajectory_energy"].max() > 0  # random actions do move the object
+
+
+def test_stream_equals_batch_on_real_rollouts(rollout):
+    env_id, td = rollout
+    batch = TrajectoryEnergy(**energy_preset(env_id))(td.exclude(*ENERGY_KEYS))
+    for key in ENERGY_KEYS:
+        torch.testing.assert_close(batch[key], td[key], rtol=1e-5, atol=1e-5)
+
+
+def test_data_that_holds_energy_is_returned_unchanged(rollout):
+    env_id, td = rollout
+    marked = td.clone()
+    marked["next", "trajectory_energy"] += 1.0
+    out = TrajectoryEnergy(**energy_preset(env_id))(marked)
+    torch.testing.assert_close(out["next", "trajectory_energy"], td["next", "trajectory_energy"] + 1)
+
+
+def test_collector_interleaved_flat_and_done_only_batches_match_stream():
+    env_id = "FetchPickAndPlace-v4"
+    env = SerialEnv(2, [partial(make_env, env_id, seed) for seed in (0, 1)])
+    collector = Collector(env, policy=None, frames_per_batch=2 * 70, total_frames=2 * 70)
+    data = next(iter(collector))
+    collector.shutdown()
+    assert data.shape == (2, 70) and data["next", "done"].sum() == 2
+    assert data["next", "trajectory_energy"].max() > 0
+    transform = TrajectoryEnergy(**energy_preset(env_id))
+    # flat, time-major: the two envs' frames alternate; trajectories told apart by traj_ids
+    flat = data.transpose(0, 1).reshape(-1)
+    out = transform(flat.exclude(*ENERGY_KEYS))
+    for key in ENERGY_KEYS:
+        torch.testing.assert_close(out[key], flat[key], rtol=1e-5, atol=1e-5)
+    # [B, T] without traj_ids: done flags along the time dim
+    out = transform(data.exclude(*ENERGY_KEYS, ("collector", "traj_ids")))
+    for key in ENERGY_KEYS:
+        torch.testing.assert_close(out[key], data[key], rtol=1e-5, atol=1e-5)
+
+
+def test_replay_buffer_write_time_transform_and_collector_postproc():
+    env_id = "FetchPickAndPlace-v4"
+    raw_env = GymEnv(env_id)
+    raw_env.set_seed(3)
+    transform = TrajectoryEnergy(**energy_preset(env_id))
+    collector = Collector(raw_env, policy=None, frames_per_batch=100, total_frames=100)
+    data = next(iter(collector))
+    collector.shutdown()
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), transform=transform)
+    rb.extend(data)
+    stored = rb.storage[:100]
+    expected = transform.inv(data)
+    for key in ENERGY_KEYS:
+        torch.testing.assert_close(stored[key], expected[key])
+    assert ("next", "trajectory_energy") not in data.keys(True)  # inv works on a copy
+    sample = rb.sample(32)  # sample-time forward leaves the stored energies alone
+    torch.testing.assert_close(sample[ENERGY_KEYS[1]], rb.storage[sample["index"]][ENERGY_KEYS[1]])
+
+
+def test_partial_reset_of_a_batched_env_resets_only_that_env():
+    env_id = "FetchPickAndPlace-v4"
+    base = SerialEnv(2, lambda: GymEnv(env_id))
+    env = TransformedEnv(base, Compose(DoubleToFloat(), TrajectoryEnergy(**energy_preset(env_id))))
+    env.set_seed(0)
+    td = env.reset()
+    for _ in range(5):
+        td = env.step_and_maybe_reset(env.rand_action(td))[1]
+    before = td["trajectory_energy"].clone()
+    assert (before > 0).all()
+    td["_reset"] = torch.tensor([[True], [False]])
+    after = env.reset(td)
+    assert after["trajectory_energy"][0].item() == 0 and after["motion_energy"][0].item() == 0
+    assert after["trajectory_energy"][1] == before[1]
+
+
+def test_parallel_env_stream_matches_batch():
+    env_id = "FetchPickAndPlace-v4"
+    makers = [partial(make_env, env_id, seed) for seed in (0, 1)]
+    env = ParallelEnv(2, makers, mp_start_method="fork")
+    try:
+        check_env_specs(env)
+        td = env.rollout(60, break_when_any_done=False)
+    finally:
+        env.close()
+    out = TrajectoryEnergy(**energy_preset(env_id))(td.exclude(*ENERGY_KEYS))
+    for key in ENERGY_KEYS:
+        torch.testing.assert_close(out[key], td[key], rtol=1e-5, atol=1e-5)
+
+
+def test_batch_rejects_a_trajectory_that_starts_mid_episode():
+    env_id = "FetchPickAndPlace-v4"
+    env = TransformedEnv(GymEnv(env_id), Compose(DoubleToFloat(), StepCounter()))
+    td = env.rollout(30)
+    with pytest.raises(ValueError, match="mid-episode"):
+        TrajectoryEnergy(**energy_preset(env_id))(td[10:])
+
+
+def test_batch_bad_input():
+    transform = TrajectoryEnergy()
+    no_goal = TensorDict({"observation": torch.zeros(4, 3)}, [4])
+    with pytest.raises(KeyError, match="achieved_goal"):
+        transform(no_goal)
+    no_ids = TensorDict(
+        {"achieved_goal": torch.zeros(4, 3), ("next", "achieved_goal"): torch.zeros(4, 3)}, [4]
+    )
+    with pytest.raises(KeyError, match="traj_ids"):
+        transform(no_ids)
+    nan = no_ids.clone()
+    nan["next", "done"] = torch.zeros(4, 1, dtype=torch.bool)
+    nan["next", "achieved_goal"][1, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        transform(nan)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"clip_max": -0.5}, "clip_max"), ({"dt": 0}, "dt"), ({"quat": slice(3, 5)}, "quat")],
+)
+def test_transform_rejects_bad_parameters(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        TrajectoryEnergy(**kwargs)
+
+
+def test_preset_goal_mismatch_and_unknown_id():
+    with pytest.raises(ValueError, match="quat"):
+        TrajectoryEnergy(**energy_preset("HandManipulateBlock-v1"))(
+            TensorDict(
+                {
+                    "achieved_goal": torch.zeros(3, 3),
+                    ("next", "achieved_goal"): torch.zeros(3, 3),
+                    ("next", "done"): torch.zeros(3, 1, dtype=torch.bool),
+                },
+                [3],
+            )
+        )
+    with pytest.raises(ValueError, match="pos=slice"):
+        energy_preset("HandReach-v2")
+    assert energy_preset("FetchPush-v4", gym.make("FetchPush-v4"))["dt"] == pytest.approx(0.04)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_batch_on_cuda_matches_cpu(rollout):
+    env_id, td = rollout
+    transform = TrajectoryEnergy(**energy_preset(env_id))
+    out = transform(td.exclude(*ENERGY_KEYS).to("cuda"))
+    for key in ENERGY_KEYS:
+        torch.testing.assert_close(out[key].cpu(), td[key], rtol=1e-5, atol=1e-5)
