@@ -23,7 +23,12 @@ def spin_about_z(omega, steps, start=0.0, dtype=torch.float64):
     """[steps+1, 7] states at rest in position, spinning about z by omega rad per step."""
     angle = start + omega * torch.arange(steps + 1, dtype=dtype)
     quat = torch.stack(
-        [torch.cos(angle / 2), torch.zeros_like(angle), torch.zeros_like(angle), torch.sin(angle / 2)],
+        [
+            torch.cos(angle / 2),
+            torch.zeros_like(angle),
+            torch.zeros_like(angle),
+            torch.sin(angle / 2),
+        ],
         -1,
     )
     return torch.cat([torch.zeros(steps + 1, 3, dtype=dtype) + 0.4, quat], -1)
@@ -59,7 +64,9 @@ def test_drop_clips_negative_transitions_to_zero():
 
 
 def test_clip_saturates_at_clip_max():
-    ag = positions([0.4 + 0.05 * t for t in range(6)])  # each step gains 9.81 * 0.05 ≈ 0.49 + kinetic
+    ag = positions(
+        [0.4 + 0.05 * t for t in range(6)]
+    )  # each step gains 9.81 * 0.05 ≈ 0.49 + kinetic
     e = transition_energy(ag, dt=DT, clip_max=0.3)
     assert torch.equal(e, torch.full((5,), 0.3, dtype=torch.float64))
     assert trajectory_energy(ag, dt=DT, clip_max=0.3).item() == pytest.approx(1.5)
@@ -94,14 +101,20 @@ def test_q_and_minus_q_give_the_same_energy():
     flipped = ag.clone()
     flipped[:, 3:7] *= torch.where(torch.rand(30, 1) < 0.5, -1.0, 1.0).double()
     kwargs = dict(quat=slice(3, 7), dt=DT)
-    torch.testing.assert_close(transition_energy(ag, **kwargs), transition_energy(flipped, **kwargs))
+    torch.testing.assert_close(
+        transition_energy(ag, **kwargs), transition_energy(flipped, **kwargs)
+    )
 
 
 def test_quaternion_to_euler_known_angles_and_normalisation():
     half = math.sqrt(0.5)
     c8, s8 = math.cos(math.pi / 8), math.sin(math.pi / 8)
-    q = torch.tensor([[1.0, 0, 0, 0], [half, half, 0, 0], [c8, 0, s8, 0], [2 * half, 0, 0, 2 * half]])
-    expected = torch.tensor([[0, 0, 0], [math.pi / 2, 0, 0], [0, math.pi / 4, 0], [0, 0, math.pi / 2]])
+    q = torch.tensor(
+        [[1.0, 0, 0, 0], [half, half, 0, 0], [c8, 0, s8, 0], [2 * half, 0, 0, 2 * half]]
+    )
+    expected = torch.tensor(
+        [[0, 0, 0], [math.pi / 2, 0, 0], [0, math.pi / 4, 0], [0, 0, math.pi / 2]]
+    )
     torch.testing.assert_close(quaternion_to_euler(q), expected)
     # asin argument is clamped: a slightly non-unit input never produces NaN
     assert torch.isfinite(quaternion_to_euler(torch.tensor([half, 0, half + 1e-7, 0]))).all()

@@ -1,5 +1,6 @@
 """TrajectoryEnergy: stream == batch == functional on real rollouts, specs, resets, bad input."""
 
+import itertools
 from functools import partial
 
 import gymnasium as gym
@@ -31,7 +32,9 @@ ENERGY_KEYS = [("next", "transition_energy"), ("next", "trajectory_energy")]
 def make_env(env_id, seed=0, double=False):
     base = GymEnv(env_id)
     transforms = [] if double else [DoubleToFloat()]
-    env = TransformedEnv(base, Compose(*transforms, TrajectoryEnergy(**energy_preset(env_id, base))))
+    env = TransformedEnv(
+        base, Compose(*transforms, TrajectoryEnergy(**energy_preset(env_id, base)))
+    )
     env.set_seed(seed)
     return env
 
@@ -40,49 +43,56 @@ def episodes_of(td):
     """Splits a single-env rollout into its episodes at ("next", "done")."""
     ends = td["next", "done"].squeeze(-1).nonzero().squeeze(-1).tolist()
     bounds = [-1] + ends + ([len(td) - 1] if not ends or ends[-1] != len(td) - 1 else [])
-    return [td[a + 1 : b + 1] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    return [td[a + 1 : b + 1] for a, b in itertools.pairwise(bounds) if b > a]
 
 
-@pytest.fixture(scope="module", params=ENVS)
+@pytest.fixture(scope="module", params=[(e, d) for e in ENVS for d in (False, True)])
 def rollout(request):
-    env_id = request.param
-    env = make_env(env_id)
+    """(env_id, tolerance, rollout) of 2.5 episodes, float32 (DoubleToFloat) or float64."""
+    env_id, double = request.param
+    env = make_env(env_id, double=double)
     T = env.base_env._env.spec.max_episode_steps
-    return env_id, env.rollout(2 * T + T // 2, break_when_any_done=False)
+    td = env.rollout(2 * T + T // 2, break_when_any_done=False)
+    # E(t+1) - E(t) cancels motion energies of up to ~1e3 (a tumbling block): one ulp of
+    # the largest of them is the rounding any two summation orders may differ by.
+    ulp = torch.finfo(td["achieved_goal"].dtype).eps * td["next", "motion_energy"].max().item()
+    return env_id, {"rtol": 1e-5 if not double else 1e-12, "atol": max(ulp, 1e-12)}, td
 
 
-def test_env_transform_specs_pass(rollout):
-    env_id, _ = rollout
-    check_env_specs(make_env(env_id))
-    check_env_specs(make_env(env_id, double=True))
+@pytest.mark.parametrize("double", [False, True])
+@pytest.mark.parametrize("env_id", ENVS)
+def test_env_transform_specs_pass(env_id, double):
+    check_env_specs(make_env(env_id, double=double))
 
 
 def test_stream_equals_functional_on_real_rollouts(rollout):
-    env_id, td = rollout
+    env_id, tol, td = rollout
     kwargs = energy_preset(env_id)
     for episode in episodes_of(td):
         states = torch.cat([episode["achieved_goal"][:1], episode["next", "achieved_goal"]])
         expected = transition_energy(states, **kwargs)
-        torch.testing.assert_close(episode["next", "transition_energy"].squeeze(-1), expected)
-        torch.testing.assert_close(
-            episode["next", "trajectory_energy"].squeeze(-1), expected.cumsum(0), rtol=1e-5, atol=1e-5
-        )
+        streamed = episode["next", "transition_energy"].squeeze(-1)
+        torch.testing.assert_close(streamed, expected, **tol)
+        running = episode["next", "trajectory_energy"].squeeze(-1)
+        torch.testing.assert_close(running, expected.cumsum(0), **tol)
     assert td["next", "trajectory_energy"].max() > 0  # random actions do move the object
 
 
 def test_stream_equals_batch_on_real_rollouts(rollout):
-    env_id, td = rollout
+    env_id, tol, td = rollout
     batch = TrajectoryEnergy(**energy_preset(env_id))(td.exclude(*ENERGY_KEYS))
     for key in ENERGY_KEYS:
-        torch.testing.assert_close(batch[key], td[key], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(batch[key], td[key], **tol)
 
 
 def test_data_that_holds_energy_is_returned_unchanged(rollout):
-    env_id, td = rollout
+    env_id, _, td = rollout
     marked = td.clone()
     marked["next", "trajectory_energy"] += 1.0
     out = TrajectoryEnergy(**energy_preset(env_id))(marked)
-    torch.testing.assert_close(out["next", "trajectory_energy"], td["next", "trajectory_energy"] + 1)
+    torch.testing.assert_close(
+        out["next", "trajectory_energy"], td["next", "trajectory_energy"] + 1
+    )
 
 
 def test_collector_interleaved_flat_and_done_only_batches_match_stream():
@@ -207,8 +217,8 @@ def test_preset_goal_mismatch_and_unknown_id():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_batch_on_cuda_matches_cpu(rollout):
-    env_id, td = rollout
+    env_id, tol, td = rollout
     transform = TrajectoryEnergy(**energy_preset(env_id))
     out = transform(td.exclude(*ENERGY_KEYS).to("cuda"))
     for key in ENERGY_KEYS:
-        torch.testing.assert_close(out[key].cpu(), td[key], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(out[key].cpu(), td[key], **tol)

@@ -118,9 +118,15 @@ def check_energy_params(
     if len(weights) != 3:
         raise ValueError(f"weights must be (potential, kinetic, rotational), got {weights!r}.")
     return dict(
-        pos=pos, quat=quat, dt=float(dt), gravity=float(gravity), mass=float(mass),
-        inertia=inertia, weights=weights,
-        clip_max=None if clip_max is None else float(clip_max), wrap_angles=bool(wrap_angles),
+        pos=pos,
+        quat=quat,
+        dt=float(dt),
+        gravity=float(gravity),
+        mass=float(mass),
+        inertia=inertia,
+        weights=weights,
+        clip_max=None if clip_max is None else float(clip_max),
+        wrap_angles=bool(wrap_angles),
     )
 
 
@@ -144,7 +150,9 @@ def _motion(prev_ag: Tensor, ag: Tensor, p: dict) -> Tensor:
     dpos = ag[..., p["pos"]] - prev_ag[..., p["pos"]]
     energy = p["weights"][1] * p["mass"] * dpos.square().sum(-1) / two_dt2
     if p["quat"] is not None:
-        dang = quaternion_to_euler(ag[..., p["quat"]]) - quaternion_to_euler(prev_ag[..., p["quat"]])
+        dang = quaternion_to_euler(ag[..., p["quat"]]) - quaternion_to_euler(
+            prev_ag[..., p["quat"]]
+        )
         if p["wrap_angles"]:
             dang = _wrap(dang)
         inertia = dang.new_tensor(p["inertia"])
@@ -214,8 +222,16 @@ def transition_energy(
         ``[..., T]`` transition energies ``e_0 … e_{T-1}``.
     """
     p = check_energy_params(
-        achieved_goal.shape[-1], pos=pos, quat=quat, dt=dt, gravity=gravity, mass=mass,
-        inertia=inertia, weights=weights, clip_max=clip_max, wrap_angles=wrap_angles,
+        achieved_goal.shape[-1],
+        pos=pos,
+        quat=quat,
+        dt=dt,
+        gravity=gravity,
+        mass=mass,
+        inertia=inertia,
+        weights=weights,
+        clip_max=clip_max,
+        wrap_angles=wrap_angles,
     )
     if achieved_goal.ndim < 2 or achieved_goal.shape[-2] < 2:
         raise ValueError(
@@ -230,5 +246,5 @@ def transition_energy(
 
 
 def trajectory_energy(achieved_goal: Tensor, **params) -> Tensor:
-    """``E_traj = sum_t e_t``: ``[..., T+1, D] -> [...]``. Same keywords as :func:`transition_energy`."""
+    """``E_traj = sum_t e_t``: ``[..., T+1, D] -> [...]``; keywords of :func:`transition_energy`."""
     return transition_energy(achieved_goal, **params).sum(-1)

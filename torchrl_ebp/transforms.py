@@ -74,8 +74,15 @@ class TrajectoryEnergy(Transform):
         traj_key: NestedKey = ("collector", "traj_ids"),
     ):
         self.energy_kwargs = check_energy_params(
-            pos=pos, quat=quat, dt=dt, gravity=gravity, mass=mass, inertia=inertia,
-            weights=weights, clip_max=clip_max, wrap_angles=wrap_angles,
+            pos=pos,
+            quat=quat,
+            dt=dt,
+            gravity=gravity,
+            mass=mass,
+            inertia=inertia,
+            weights=weights,
+            clip_max=clip_max,
+            wrap_angles=wrap_angles,
         )
         self.achieved_goal_key = achieved_goal_key
         self.traj_key = traj_key
@@ -196,7 +203,9 @@ class TrajectoryEnergy(Transform):
         # padded past the end with the last state (zero increase there, never read back).
         steps = torch.arange(int(lengths.max()) + 1, device=ag.device)
         k = torch.minimum(steps, lengths[:, None])
-        source = torch.where(k == 0, order[starts][:, None], order[(starts[:, None] + k - 1).clamp_min(0)])
+        source = torch.where(
+            k == 0, order[starts][:, None], order[(starts[:, None] + k - 1).clamp_min(0)]
+        )
         states = torch.where((k == 0)[..., None], ag[source], next_ag[source])  # [S, L_max+1, D]
         e = transition_energy(states, **self.energy_kwargs)  # [S, L_max]
         shape = (*tensordict.shape, 1)
