@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from torchrl_ebp import quaternion_to_euler, trajectory_energy, transition_energy
-from torchrl_ebp.energy import energy_step
+from torchrl_ebp.energy import check_energy_params, energy_step
 
 DT, G = 0.04, 9.81
 DTYPES = [torch.float32, torch.float64]
@@ -133,9 +133,10 @@ def test_energy_step_streams_the_same_numbers():
     torch.manual_seed(2)
     ag = torch.rand(11, 7, dtype=torch.float64)
     kwargs = dict(quat=slice(3, 7), dt=DT, clip_max=2.5)
+    params = check_energy_params(7, **kwargs)
     motion, streamed = torch.zeros((), dtype=torch.float64), []
     for t in range(10):
-        e, motion = energy_step(ag[t], ag[t + 1], motion, **kwargs)
+        e, motion = energy_step(ag[t], ag[t + 1], motion, **params)
         streamed.append(e)
     torch.testing.assert_close(torch.stack(streamed), transition_energy(ag, **kwargs))
 

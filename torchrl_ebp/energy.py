@@ -61,13 +61,21 @@ def quaternion_to_euler(q: Tensor) -> Tensor:
 
 
 def _as_slice(value: SliceLike, name: str) -> slice | None:
-    if value is None or isinstance(value, slice):
-        return value
-    if isinstance(value, Sequence) and len(value) == 2 and all(isinstance(v, int) for v in value):
-        return slice(value[0], value[1])
-    raise ValueError(
-        f"{name} must be a slice, a (start, stop) pair of ints or None, got {value!r}."
-    )
+    """A contiguous, non-negative slice (or None) from a slice or a (start, stop) pair."""
+    if value is None:
+        return None
+    if not isinstance(value, slice):
+        if not (isinstance(value, Sequence) and len(value) == 2):
+            raise ValueError(
+                f"{name} must be a slice, a (start, stop) pair or None, got {value!r}."
+            )
+        value = slice(*value)
+    start, stop = value.start or 0, value.stop
+    if not (isinstance(start, int) and isinstance(stop, int) and 0 <= start < stop):
+        raise ValueError(f"{name}={value} must have int bounds 0 <= start < stop.")
+    if value.step not in (None, 1):
+        raise ValueError(f"{name}={value} must be contiguous (step 1).")
+    return slice(start, stop)
 
 
 def check_energy_params(
@@ -94,20 +102,17 @@ def check_energy_params(
     for name, sl, width in (("pos", pos, 3), ("quat", quat, 4)):
         if sl is None:
             continue
-        stop = sl.stop if goal_dim is None or sl.stop is not None else goal_dim
-        if goal_dim is not None and stop is not None and stop > goal_dim:
+        if goal_dim is not None and sl.stop > goal_dim:
             raise ValueError(
                 f"{name}={sl} does not fit an achieved goal of last dim {goal_dim}: the goal is "
                 f"too small for the slices. Pass {name} explicitly (see torchrl_ebp.energy_preset)."
             )
-        if stop is not None and (sl.start or 0) >= 0 and stop >= 0:
-            got = len(range(sl.start or 0, stop, sl.step or 1))
-            if got != width:
-                what = "x, y, z" if width == 3 else "a quaternion w, x, y, z"
-                raise ValueError(
-                    f"{name}={sl} selects {got} entries of the achieved goal; expected {width} "
-                    f"({what})."
-                )
+        if sl.stop - sl.start != width:
+            what = "x, y, z" if width == 3 else "a quaternion w, x, y, z"
+            raise ValueError(
+                f"{name}={sl} selects {sl.stop - sl.start} entries of the achieved goal; "
+                f"expected {width} ({what})."
+            )
     if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a finite positive time step (the env's dt), got {dt!r}.")
     if clip_max is not None and not (math.isfinite(clip_max) and clip_max >= 0):
@@ -132,7 +137,7 @@ def check_energy_params(
 
 def _check_finite(x: Tensor, name: str) -> None:
     if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} contains non-finite values (NaN or inf).")
+        raise ValueError(f"{name} contains non-finite values (NaN or inf) where energy is read.")
 
 
 def _wrap(angle: Tensor) -> Tensor:
@@ -140,30 +145,26 @@ def _wrap(angle: Tensor) -> Tensor:
     return angle - (2 * math.pi) * torch.ceil((angle - math.pi) / (2 * math.pi))
 
 
-def _potential(ag: Tensor, p: dict) -> Tensor:
-    return p["weights"][0] * p["mass"] * p["gravity"] * ag[..., p["pos"]][..., 2]
-
-
 def _motion(prev_ag: Tensor, ag: Tensor, p: dict) -> Tensor:
     """``w_k E_k + w_r E_r`` of state ``ag`` reached from ``prev_ag``: ``[...]``."""
     two_dt2 = 2 * p["dt"] ** 2
     dpos = ag[..., p["pos"]] - prev_ag[..., p["pos"]]
-    energy = p["weights"][1] * p["mass"] * dpos.square().sum(-1) / two_dt2
+    energy = dpos.square().sum(-1) * (p["weights"][1] * p["mass"] / two_dt2)
     if p["quat"] is not None:
-        dang = quaternion_to_euler(ag[..., p["quat"]]) - quaternion_to_euler(
-            prev_ag[..., p["quat"]]
-        )
+        euler = quaternion_to_euler(torch.stack((prev_ag[..., p["quat"]], ag[..., p["quat"]])))
+        dang = euler[1] - euler[0]
         if p["wrap_angles"]:
             dang = _wrap(dang)
         inertia = dang.new_tensor(p["inertia"])
-        energy = energy + p["weights"][2] * (inertia * dang.square()).sum(-1) / two_dt2
+        energy = energy + (inertia * dang.square()).sum(-1) * (p["weights"][2] / two_dt2)
     return energy
 
 
 def _increase(ag: Tensor, next_ag: Tensor, motion: Tensor, next_motion: Tensor, p: dict) -> Tensor:
     """Clipped energy increase ``clip(E(t+1) - E(t), 0, E_max)``."""
-    delta = (_potential(next_ag, p) - _potential(ag, p)) + (next_motion - motion)
-    return delta.clamp(min=0.0, max=p["clip_max"])
+    z = p["pos"].start + 2
+    potential = (next_ag[..., z] - ag[..., z]) * (p["weights"][0] * p["mass"] * p["gravity"])
+    return (potential + (next_motion - motion)).clamp(min=0.0, max=p["clip_max"])
 
 
 def energy_step(
@@ -171,25 +172,23 @@ def energy_step(
 ) -> tuple[Tensor, Tensor]:
     """One streaming step: the transition energy of ``s_t -> s_{t+1}``.
 
+    This runs at every env step, so it does not validate: ``params`` must come from
+    :func:`check_energy_params` (called once, with the goal dim). Only the result is
+    checked for non-finite values.
+
     Args:
         achieved_goal: ``[..., D]``, ``s_t``.
         next_achieved_goal: ``[..., D]``, ``s_{t+1}``.
         motion_energy: ``[...]``, the motion energy of ``s_t`` (0 at the first state).
-        **params: the keyword arguments of :func:`transition_energy`.
+        **params: the validated keyword arguments of :func:`transition_energy`.
 
     Returns:
         ``(e_t, motion energy of s_{t+1})``, both ``[...]``.
     """
-    p = check_energy_params(achieved_goal.shape[-1], **params)
-    if next_achieved_goal.shape != achieved_goal.shape:
-        raise ValueError(
-            f"next_achieved_goal has shape {tuple(next_achieved_goal.shape)}, "
-            f"expected that of achieved_goal {tuple(achieved_goal.shape)}."
-        )
-    _check_finite(achieved_goal, "achieved_goal")
-    _check_finite(next_achieved_goal, "next_achieved_goal")
-    next_motion = _motion(achieved_goal, next_achieved_goal, p)
-    return _increase(achieved_goal, next_achieved_goal, motion_energy, next_motion, p), next_motion
+    next_motion = _motion(achieved_goal, next_achieved_goal, params)
+    e = _increase(achieved_goal, next_achieved_goal, motion_energy, next_motion, params)
+    _check_finite(e, "the achieved goal")
+    return e, next_motion
 
 
 def transition_energy(

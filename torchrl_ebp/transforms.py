@@ -129,6 +129,7 @@ class TrajectoryEnergy(Transform):
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         ag_spec = observation_spec[self.achieved_goal_key]
+        check_energy_params(ag_spec.shape[-1], **self.energy_kwargs)  # slices fit the goal
         for key in (self.transition_key, self.trajectory_key, self.motion_key):
             observation_spec[key] = self._energy_spec(ag_spec)
         return observation_spec
