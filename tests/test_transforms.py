@@ -222,3 +222,24 @@ def test_batch_on_cuda_matches_cpu(rollout):
     out = transform(td.exclude(*ENERGY_KEYS).to("cuda"))
     for key in ENERGY_KEYS:
         torch.testing.assert_close(out[key].cpu(), td[key], **tol)
+
+
+def test_runs_under_a_collector_with_a_policy():
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import MLP
+
+    env = make_env("FetchPickAndPlace-v4")
+    policy = TensorDictModule(
+        torch.nn.Sequential(MLP(in_features=25, out_features=4, num_cells=[32]), torch.nn.Tanh()),
+        in_keys=["observation"],
+        out_keys=["action"],
+    )
+    collector = Collector(env, policy, frames_per_batch=60, total_frames=120)
+    batches = list(collector)
+    collector.shutdown()
+    data = torch.cat(batches)
+    assert data["next", "trajectory_energy"].shape == (120, 1)
+    out = TrajectoryEnergy(**energy_preset("FetchPickAndPlace-v4"))(data.exclude(*ENERGY_KEYS))
+    # the second collector batch continues the first episode: batch mode on the whole stream
+    for key in ENERGY_KEYS:
+        torch.testing.assert_close(out[key], data[key], rtol=1e-5, atol=1e-5)
