@@ -24,11 +24,14 @@ Workload: Fetch shapes (observation 25, goals 3, action 4, T = 50), flat frames 
 episodes with ``("collector", "traj_ids")``, done at every 50th step, and the energy keys that
 ``TrajectoryEnergy`` writes (a quarter of the episodes never move the object: zero energy).
 
-Each buffer is filled to capacity by one ``extend``. Then, per batch size: the sampling time
-(median of ``--repeats`` repeats, each interleaved with the gather floor), the first sample right
-after writing one episode against the sample that follows it, and finally the insert rate
-(episodes/s, one episode per ``extend``, on the full buffer) against a plain
-``TensorDictReplayBuffer`` + ``RandomSampler`` extend, interleaved the same way.
+Each buffer is filled to capacity by one ``extend`` (memory: RSS delta of the build, and the
+bytes of its storage). Then, per batch size, the sampling time: median of ``--repeats`` rounds,
+a round timing every system in turn, each followed by the gather floor, so that all comparisons
+are made within seconds of each other on a noisy machine. Last, system by system: the first
+sample right after writing one episode against the sample that follows it, and the insert rate
+(episodes/s, one episode per write, on the full buffer) against a plain
+``TensorDictReplayBuffer`` + ``RandomSampler`` extend, interleaved the same way. Timings use one
+torch thread unless ``--threads`` says otherwise.
 
 TorchRL's ``HERReplayBuffer`` raises on the first sample after a write once its storage is full
 (its episode-cache key compares ``_last_cursor`` tensors), so it is measured on the full buffer
@@ -395,21 +398,33 @@ class Timer:
         return max(1, min(10_000, math.ceil(self.min_time / self.per_call(fn, 1))))
 
 
-def measure_sampling(system: System, floor, batch_size: int, timer: Timer, repeats: int) -> dict:
-    """Median sampling time over ``repeats``, each interleaved with the gather floor."""
-    sample, gather = (lambda: system.sample(batch_size)), (lambda: floor(batch_size))
-    calls, floor_calls = timer.calls_for(sample), timer.calls_for(gather)
-    times, floor_times = [], []
+def measure_sampling(systems: dict[str, System], floor, batch_size: int, timer: Timer,
+                     repeats: int) -> dict[str, dict]:
+    """Median sampling time of every system over ``repeats`` rounds.
+
+    Each round times every system in turn, each followed by the gather floor, so that systems
+    and floor are compared within the same few seconds of a noisy machine.
+    """
+    gather = lambda: floor(batch_size)  # noqa: E731
+    samples = {name: (lambda s=system: s.sample(batch_size)) for name, system in systems.items()}
+    calls = {name: timer.calls_for(sample) for name, sample in samples.items()}
+    floor_calls = timer.calls_for(gather)
+    times = {name: [] for name in systems}
+    floor_times = {name: [] for name in systems}
     for _ in range(repeats):
-        times.append(timer.per_call(sample, calls))
-        floor_times.append(timer.per_call(gather, floor_calls))
+        for name, sample in samples.items():
+            times[name].append(timer.per_call(sample, calls[name]))
+            floor_times[name].append(timer.per_call(gather, floor_calls))
     return {
-        "transitions_per_s": batch_size / statistics.median(times),
-        "sample_ms": 1e3 * statistics.median(times),
-        "floor_transitions_per_s": batch_size / statistics.median(floor_times),
-        "time_ratio_to_floor": statistics.median(
-            t / f for t, f in zip(times, floor_times, strict=True)),
-        "calls_per_repeat": calls,
+        name: {
+            "transitions_per_s": batch_size / statistics.median(times[name]),
+            "sample_ms": 1e3 * statistics.median(times[name]),
+            "floor_transitions_per_s": batch_size / statistics.median(floor_times[name]),
+            "time_ratio_to_floor": statistics.median(
+                t / f for t, f in zip(times[name], floor_times[name], strict=True)),
+            "calls_per_repeat": calls[name],
+        }
+        for name in systems
     }
 
 
@@ -463,8 +478,8 @@ def _device_bytes(device: torch.device) -> int | None:
     return torch.cuda.memory_allocated(device) if device.type == "cuda" else _rss_bytes()
 
 
-def run_system(name: str, data: TensorDict, floor, reference: System, episodes: EpisodeSource,
-               batch_sizes: list[int], timer: Timer, repeats: int) -> dict:
+def build_system(name: str, data: TensorDict) -> tuple[System | None, dict]:
+    """Builds and fills one system; returns it (None if unavailable) and its record so far."""
     gc.collect()
     before = _device_bytes(data.device)
     start = time.perf_counter()
@@ -472,21 +487,24 @@ def run_system(name: str, data: TensorDict, floor, reference: System, episodes: 
         system = BUILDERS[name](data)
     except SystemUnavailable as reason:
         print(f"  {LABELS[name]}: skipped, {reason}")
-        return {"skipped": str(reason)}
+        return None, {"skipped": str(reason)}
     fill_s = time.perf_counter() - start
     after = _device_bytes(data.device)
-    record = {
+    memory_key = "rss_delta_bytes" if data.device.type == "cpu" else "cuda_delta_bytes"
+    print(f"  {LABELS[name]}: filled in {fill_s:.1f}s")
+    return system, {
         "config": system.config,
         "fill_s": fill_s,
         "memory": {"storage_bytes": system.storage_bytes,
-                   "rss_delta_bytes" if data.device.type == "cpu" else "cuda_delta_bytes":
-                   None if before is None else after - before},
+                   memory_key: None if before is None else after - before},
         "batches": {},
     }
-    for b in batch_sizes:
-        record["batches"][str(b)] = measure_sampling(system, floor, b, timer, repeats)
-    if system.write is None:
-        return record
+
+
+def measure_writes(name: str, system: System, record: dict, reference: System,
+                   episodes: EpisodeSource, batch_sizes: list[int], timer: Timer,
+                   repeats: int) -> None:
+    """Adds the after-write samples (per batch size) and the insert rate to ``record``."""
     for b in batch_sizes:
         after_write = measure_after_write(system, episodes, b, timer, repeats)
         record["batches"][str(b)]["after_write"] = after_write
@@ -497,7 +515,6 @@ def run_system(name: str, data: TensorDict, floor, reference: System, episodes: 
     if system.crashes_after_write:
         record["note"] = ("sampling timed on the full buffer before any further write: "
                           "sampling after a write on a full buffer raises (see after_write)")
-    return record
 
 
 # --------------------------------------------------------------------------------------------
@@ -675,7 +692,7 @@ def parse_args(argv=None):
     parser.add_argument("--sizes", type=float, nargs="+", default=[1e5, 1e6],
                         help="buffer sizes in transitions (multiples of 50)")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 4096])
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--min-time", type=float, default=0.2,
                         help="seconds per timed repeat (sets the calls per repeat)")
     parser.add_argument("--systems", nargs="+", choices=list(BUILDERS), default=list(BUILDERS))
@@ -702,22 +719,32 @@ def parse_args(argv=None):
 
 
 def run_size(n: int, args, timer: Timer, device: torch.device) -> dict[str, dict]:
-    """Every system on a buffer of ``n`` transitions; returns their records by name."""
+    """Every system on a buffer of ``n`` transitions; returns their records by name.
+
+    All systems are built first and live together (about 0.3 GB each at 1e6), so that the
+    sampling rounds interleave them; the writes (after-write samples, insert rate) come last,
+    one system at a time.
+    """
     generator = torch.Generator().manual_seed(args.seed)
     data = make_frames(n // T, 0, generator).to(device)
     episodes = EpisodeSource(n // T, generator, device)
     floor = gather_floor(data)
     reference = build_tdrb_random(data)
-    for b in args.batch_sizes:  # warm the allocator and the dispatcher before any timing
-        timer.per_call(lambda b=b: (reference.sample(b), floor(b)), 3)
-    records = {}
+    systems, records = {}, {}
     for name in args.systems:
+        system, records[name] = build_system(name, data)
+        if system is not None:
+            systems[name] = system
+    for b in args.batch_sizes:
+        timer.per_call(lambda b=b: (reference.sample(b), floor(b)), 3)  # warm-up
         start = time.perf_counter()
-        records[name] = run_system(name, data, floor, reference, episodes, args.batch_sizes,
-                                   timer, args.repeats)
-        if "skipped" not in records[name]:
-            print(f"  {LABELS[name]}: done in {time.perf_counter() - start:.1f}s")
-        gc.collect()
+        for name, row in measure_sampling(systems, floor, b, timer, args.repeats).items():
+            records[name]["batches"][str(b)] = row
+        print(f"  sampling B={b}: {time.perf_counter() - start:.1f}s")
+    for name, system in systems.items():
+        if system.write is not None:
+            measure_writes(name, system, records[name], reference, episodes, args.batch_sizes,
+                           timer, args.repeats)
     return records
 
 
