@@ -2,11 +2,14 @@
 
 from torchrl_ebp.energy import quaternion_to_euler, trajectory_energy, transition_energy
 from torchrl_ebp.presets import energy_preset
+from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
 from torchrl_ebp.transforms import TrajectoryEnergy
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "EnergyPrioritizedSampler",
+    "HERPrioritizedSampler",
     "TrajectoryEnergy",
     "energy_preset",
     "quaternion_to_euler",

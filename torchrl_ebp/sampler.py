@@ -1,0 +1,722 @@
+"""Hindsight samplers for stock TorchRL replay buffers: EBP, uniform HER and HER + PER.
+
+All three share the trajectory bookkeeping (:class:`~torchrl_ebp.trajectories.TrajectoryIndex`)
+and the relabel (:mod:`torchrl_ebp.her`); they differ only in how a transition is drawn:
+
+- :class:`EnergyPrioritizedSampler`: a trajectory with ``P ∝ E_traj^α`` (SPEC §2), then a
+  uniform step; ``prioritize=False`` gives uniform HER.
+- :class:`HERPrioritizedSampler`: a transition from TorchRL's sum tree of TD-error priorities.
+
+**How they plug into a buffer.** The samplers need no buffer subclass. TorchRL's writers
+call ``ReplayBuffer.mark_update(index)`` after every write, which forwards
+``sampler.mark_update(index, storage=storage)``: the new rows are read there (a few keys at
+the written slots only) and the bookkeeping is updated eagerly. ``sample(storage, B)``
+draws the slots and the goal source steps, gathers the ``B`` candidate goals and stashes
+them in a thread-local (prefetching runs ``_sample`` in worker threads). Both
+``ReplayBuffer._sample`` and ``TensorDictReplayBuffer._sample`` then call
+``sampler._set_sample_names(batch)`` on the gathered batch, in the same thread and
+*before* the buffer's transform; that is where the goals and rewards are written. So a
+buffer transform (e.g. a goal normaliser) sees the relabeled goals, and its output is not
+overwritten afterwards. The relabeled values are deliberately kept out of ``info``:
+``TensorDictReplayBuffer.sample`` copies every ``info`` entry into the batch *after* the
+transform, which would clobber what the transform produced. ``info`` carries only
+``"priority_weight"`` (when enabled), the key TorchRL losses read.
+
+The batch is a copy: stored data stays raw (goal normalisation belongs to the networks).
+"""
+
+from __future__ import annotations
+
+import threading
+import warnings
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import torch
+from tensordict import NestedKey, TensorDictBase, is_tensor_collection
+from tensordict.utils import unravel_key
+from torchrl.data.replay_buffers.samplers import PrioritizedSampler, Sampler
+from torchrl.data.replay_buffers.storages import Storage, TensorStorage
+
+from torchrl_ebp.her import (
+    _next,
+    check_her_ratio,
+    check_strategy,
+    goal_steps,
+    relabel,
+    uniform_int,
+    uniforms,
+)
+from torchrl_ebp.trajectories import TrajectoryIndex, WriteResult
+
+__all__ = ["EnergyPrioritizedSampler", "HERPrioritizedSampler"]
+
+_ENERGY_HINT = (
+    "add torchrl_ebp.TrajectoryEnergy to the env (or apply it to collected batches) so every "
+    "frame carries it"
+)
+
+
+class _Tables(NamedTuple):
+    """Draw tables over the ``K`` record rows, rebuilt after writes (``O(K)``, no gathers).
+
+    Rows that may not be drawn have zero width in the cumulative tables, so
+    ``searchsorted(cdf, u, right=True)`` with ``u`` in ``[0, 1)`` lands on a drawable row.
+    """
+
+    steps_cdf: torch.Tensor | None  # [K] long, cumulative lengths of drawable rows ("random")
+    steps_total: int  # number of drawable steps
+    cdf: torch.Tensor | None  # [K] float64, cumulative probabilities, cdf[-1] == 1
+    weight: torch.Tensor | None  # [K] float32, importance weights
+    uniform: bool  # every priority was zero: uniform fallback
+
+
+def _storage_table(storage: Storage) -> TensorDictBase:
+    """The storage's ``[N]`` tensordict (views of its columns, nothing is copied)."""
+    table = getattr(storage, "_storage", None)
+    if not isinstance(storage, TensorStorage) or not is_tensor_collection(table):
+        raise TypeError(
+            "Hindsight samplers need a TensorStorage of tensordicts (LazyTensorStorage or "
+            f"LazyMemmapStorage); got {type(storage).__name__}."
+        )
+    if storage.ndim != 1 or table.batch_dims != 1:
+        raise ValueError(
+            "Hindsight samplers need a flat storage, one env step per slot; this one holds "
+            f"items of shape {tuple(table.batch_size[1:])} (storage ndim={storage.ndim}). Write "
+            "flat frames, e.g. rb.extend(batch.reshape(-1)), into a storage with ndim=1."
+        )
+    return table
+
+
+def _column(table: TensorDictBase, key: NestedKey, hint: str) -> torch.Tensor:
+    column = table.get(key, None)
+    if column is None:
+        raise KeyError(f"{key!r} is not in the replay buffer's storage: {hint}.")
+    return column
+
+
+def _rows(table: TensorDictBase, key: NestedKey, slots: torch.Tensor, hint: str) -> torch.Tensor:
+    """``[n]``: the per-step scalar ``key`` (stored ``[N]`` or ``[N, 1]``) at ``slots``."""
+    column = _column(table, key, hint)
+    if column[:1].numel() != 1:
+        raise ValueError(
+            f"{key!r} must hold one value per step (shape [N] or [N, 1]); got per-step shape "
+            f"{tuple(column.shape[1:])}. The storage must be flat, one env step per slot."
+        )
+    return column[slots.to(column.device)].reshape(-1).to(slots.device)
+
+
+class _Hindsight:
+    """The parts the hindsight samplers share: bookkeeping on writes and the relabel hook."""
+
+    _needs_energy = False
+
+    def _setup(
+        self,
+        reward_fn,
+        strategy: str,
+        her_ratio: float,
+        *,
+        include_incomplete: bool,
+        energy_key: NestedKey,
+        traj_key: NestedKey,
+        done_key: NestedKey,
+        achieved_goal_key: NestedKey,
+        desired_goal_key: NestedKey,
+        reward_key: NestedKey,
+        relabeled_key: NestedKey,
+    ) -> None:
+        if not callable(reward_fn):
+            raise TypeError(
+                "reward_fn must be a callable (achieved_goal, desired_goal) -> reward, e.g. "
+                f"torchrl_ebp.her.fetch_reward; got {type(reward_fn).__name__}."
+            )
+        self.reward_fn = reward_fn
+        self.strategy = check_strategy(strategy)
+        self.her_ratio = check_her_ratio(her_ratio)
+        self.include_incomplete = bool(include_incomplete)
+        self.energy_key = unravel_key(energy_key)
+        self.traj_key = unravel_key(traj_key)
+        self.done_key = unravel_key(done_key)
+        self.achieved_goal_key = unravel_key(achieved_goal_key)
+        self.desired_goal_key = unravel_key(desired_goal_key)
+        self.reward_key = unravel_key(reward_key)
+        self.relabeled_key = unravel_key(relabeled_key)
+        self._next_achieved_goal_key = _next(self.achieved_goal_key)
+        self._index: TrajectoryIndex | None = None
+        self._tables: _Tables | None = None
+        self._warned_uniform = False
+        self._local = threading.local()
+
+    # ---- writes -----------------------------------------------------------------------------
+    def mark_update(self, index, *, storage: Storage | None = None) -> None:
+        """Called by the buffer after every write, with the written slots and the storage."""
+        if storage is None:
+            raise RuntimeError(
+                f"{type(self).__name__}.mark_update needs the storage; the replay buffer passes "
+                "it on every write, so write through rb.extend / rb.add."
+            )
+        self._apply(self._ingest(index, storage))
+
+    def _ingest(self, index, storage: Storage) -> WriteResult:
+        table = _storage_table(storage)
+        if isinstance(index, tuple):
+            raise ValueError(
+                "Hindsight samplers need a flat storage (one-dimensional write indices)."
+            )
+        slots = torch.as_tensor(index, dtype=torch.long).reshape(-1)
+        if self._index is None:
+            device = _column(table, self.done_key, "frames need TorchRL's done flag").device
+            self._index = TrajectoryIndex(storage.max_size, device)
+        traj_index = self._index
+        # TorchRL's writer wraps an oversized extend onto itself: only the last N rows land.
+        written = slots.numel()
+        lost_prefix = written > traj_index.capacity
+        if lost_prefix:
+            slots = slots[-traj_index.capacity :]
+        slots = slots.to(traj_index.device)
+        if traj_index.keyed is None:
+            traj_index.keyed = self.traj_key in table.keys(include_nested=True, leaves_only=True)
+        try:
+            if traj_index.keyed and lost_prefix:
+                raise ValueError(
+                    f"An extend of {written} frames overflowed the storage (capacity "
+                    f"{traj_index.capacity}): the writer overwrote its first "
+                    f"{written - traj_index.capacity} frames within the same write, and with "
+                    f"trajectory ids ({self.traj_key!r}) the sampler cannot tell which kept "
+                    "trajectories began there. Use a storage larger than one extend (e.g. than "
+                    "the collector's frames_per_batch) or extend in smaller chunks."
+                )
+            done = _rows(table, self.done_key, slots, "frames need TorchRL's done flag").bool()
+            key = None
+            if traj_index.keyed:
+                key = _rows(table, self.traj_key, slots, "trajectory ids").long()
+            energy = None
+            if self._needs_energy:
+                energy = _rows(table, self.energy_key, slots, _ENERGY_HINT).double()
+                bad = ~torch.isfinite(energy) | (energy < 0)
+                if bad.any():
+                    where = bad.nonzero()[0, 0]
+                    raise ValueError(
+                        f"{self.energy_key!r} must be finite and >= 0 (E_traj is a sum of clipped "
+                        f"energy increases); got {energy[where].item()} at storage slot "
+                        f"{slots[where].item()}. Compute it with torchrl_ebp.TrajectoryEnergy."
+                    )
+        except Exception:
+            empty = torch.zeros(0, dtype=torch.long, device=traj_index.device)
+            self._apply(WriteResult(empty, traj_index.abandon(slots)))
+            raise
+        return traj_index.write(slots, done, key, energy, lost_prefix=lost_prefix)
+
+    def _apply(self, result: WriteResult) -> None:
+        self._tables = None
+
+    # ---- draw tables ------------------------------------------------------------------------
+    def _priorities(self, drawable: torch.Tensor) -> torch.Tensor | None:
+        """``[K]`` float64 priorities of the record rows (0 where not ``drawable``), or ``None``."""
+        return None
+
+    def _weight_exponent(self) -> float | None:
+        """``β`` of the ``priority_weight`` output, ``None`` for no weights."""
+        return None
+
+    def _build_tables(self) -> _Tables:
+        index = self._index
+        drawable = index.valid & (index.length > 0)
+        if not self.include_incomplete:
+            drawable &= ~index.open
+        lengths = torch.where(drawable, index.length, 0)
+        steps_cdf = lengths.cumsum(0) if self.strategy == "random" else None
+        steps_total = int(lengths.sum())
+        priority = self._priorities(drawable)
+        if priority is None or not steps_total:
+            return _Tables(steps_cdf, steps_total, None, None, False)
+        cdf = priority.cumsum(0)
+        uniform = not cdf[-1] > 0
+        if uniform:
+            priority = drawable.double()
+            cdf = priority.cumsum(0)
+        weight = None
+        beta = self._weight_exponent()
+        if beta is not None:
+            # (M P_i)^-β / max_j (M P_j)^-β = (p_i / p_min)^-β, p_min over the drawable rows
+            positive = priority > 0
+            p_min = torch.where(positive, priority, torch.inf).min()
+            weight = torch.where(positive, (priority / p_min).pow(-beta), 0.0).float()
+        # cdf[-1] / cdf[-1] == 1 exactly and u < 1, so searchsorted needs no clamp
+        return _Tables(steps_cdf, steps_total, cdf / cdf[-1], weight, uniform)
+
+    def _sampleable_tables(self) -> _Tables:
+        if self._tables is None:
+            self._tables = self._build_tables()
+        return self._tables
+
+    def _sampleable_count(self, storage: Storage, batch_size: int) -> int:
+        if self._index is None:
+            return 0
+        return self._sampleable_tables().steps_total
+
+    def _check_sampleable(self, storage: Storage) -> tuple[TensorDictBase, _Tables]:
+        if len(storage) == 0:
+            raise RuntimeError(
+                "Cannot sample from an empty replay buffer: extend it with collected frames first."
+            )
+        if self._index is None:
+            raise RuntimeError(
+                f"{type(self).__name__} has not seen the data in this storage: it reads new "
+                "frames when the replay buffer writes them, so write through rb.extend / rb.add "
+                "of the buffer that holds this sampler (or restore its state with rb.loads)."
+            )
+        table = _storage_table(storage)
+        tables = self._sampleable_tables()
+        if not tables.steps_total:
+            raise RuntimeError(
+                f"The replay buffer holds {len(storage)} steps but no complete trajectory: a "
+                f"trajectory can be sampled once its last step ({self.done_key!r} True) is "
+                "written, and leaves the buffer as soon as one of its steps is overwritten. "
+                "Collect whole episodes before sampling (EnergyPrioritizedSampler also takes "
+                "include_incomplete=True)."
+            )
+        return table, tables
+
+    # ---- relabel ----------------------------------------------------------------------------
+    def _draws(self, batch_size: int, extra: int) -> torch.Tensor:
+        """``[extra + 2, B]`` float64 uniforms: ``extra`` for the arm, then the goal's, the coin."""
+        return uniforms((extra + 2, batch_size), self._rng, self._index.device)
+
+    def _stash_relabel(
+        self,
+        table: TensorDictBase,
+        tables: _Tables,
+        row: torch.Tensor,
+        step: torch.Tensor,
+        length: torch.Tensor,
+        u_goal: torch.Tensor,
+        u_coin: torch.Tensor,
+    ) -> None:
+        """Picks the goal source of each sample and stashes ``(goal [B, *G], mask [B])``.
+
+        ``row``, ``step``, ``length``: ``[B]`` long, the sampled record rows, steps and lengths;
+        ``u_goal``, ``u_coin``: ``[B]`` uniforms for the goal source and the relabel coin.
+        """
+        index = self._index
+        if self.strategy == "random":
+            # a uniform step among all drawable steps: the u-th of the cumulative table
+            u = uniform_int(torch.full_like(row, tables.steps_total), u_goal)
+            row = torch.searchsorted(tables.steps_cdf, u, right=True)
+            step = u - tables.steps_cdf[row] + index.length[row]
+        else:
+            step = goal_steps(step, length, self.strategy, u_goal)
+        achieved = _column(
+            table,
+            self._next_achieved_goal_key,
+            "the storage must hold the goal env's achieved goals",
+        )
+        slots = index.record_slots.view(-1)[torch.add(step, row, alpha=index.record_slots.shape[1])]
+        self._local.pending = (achieved[slots], u_coin < self.her_ratio)
+
+    def _set_sample_names(self, data):
+        pending = getattr(self._local, "pending", None)
+        if pending is None:
+            return data
+        self._local.pending = None
+        goal, mask = pending
+        if not is_tensor_collection(data) or data.batch_size[:1] != goal.shape[:1]:
+            raise RuntimeError(
+                f"{type(self).__name__}: the gathered batch does not match the {goal.shape[0]} "
+                "sampled steps (a sample unit or collate_fn reshaped it); hindsight samplers "
+                "need the flat [B] tensordict batch."
+            )
+        return relabel(
+            data,
+            goal,
+            mask,
+            self.reward_fn,
+            achieved_goal_key=self.achieved_goal_key,
+            desired_goal_key=self.desired_goal_key,
+            reward_key=self.reward_key,
+            relabeled_key=self.relabeled_key,
+        )
+
+    # ---- checkpointing ----------------------------------------------------------------------
+    def _hindsight_state(self) -> dict[str, Any]:
+        return {
+            "index": None if self._index is None else self._index.state_dict(),
+            "warned_uniform": self._warned_uniform,
+        }
+
+    def _load_hindsight_state(self, state: dict[str, Any]) -> None:
+        index = state["index"]
+        self._index = None
+        if index is not None:
+            self._index = TrajectoryIndex(index["capacity"], index["slot_record"].device)
+            self._index.load_state_dict(index)
+        self._warned_uniform = state["warned_uniform"]
+        self._tables = None
+
+    def _empty_hindsight(self) -> None:
+        self._index = None
+        self._tables = None
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        state.pop("_local", None)
+        state["_tables"] = None
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._local = threading.local()
+
+
+class EnergyPrioritizedSampler(_Hindsight, Sampler):
+    """Energy-Based Prioritization of hindsight experience (Zhao & Tresp, CoRL 2018).
+
+    Draws a trajectory ``i`` with ``P(i) = p_i / Σ_j p_j`` over the complete, intact
+    trajectories of the buffer, ``p_i = (E_i + eps)^α`` (or ``(1/rank(E_i + eps))^α`` with
+    ``rank_based``, rank 1 for the highest energy, ties by age), then a step uniformly within
+    it, then relabels its goal (module :mod:`torchrl_ebp.her`). With every sampleable energy
+    zero it draws uniformly and warns once. ``prioritize=False`` is uniform HER (uniform
+    trajectory, uniform step) through the same code path.
+
+    ``E_i`` is ``energy_key`` at the trajectory's last step, read once when that step is
+    written; the learner never changes it. A trajectory is sampleable from its last step
+    (``done_key`` True) on, and leaves the distribution the moment any of its slots is
+    overwritten; it is then never returned again, not even as a goal source.
+
+    Trajectories are told apart by ``traj_key`` when the data holds it (TorchRL collectors
+    write ``("collector", "traj_ids")``; frames of many envs may then be interleaved).
+    Otherwise by ``done_key`` alone: the frames of every write are then **one env's stream in
+    time order**, and a trajectory still open at the end of a write continues in the next.
+    An extend larger than the capacity keeps its last ``N`` rows (what the writer leaves in
+    storage); with done flags its first, truncated trajectory is dropped, with trajectory
+    ids it raises (the truncated trajectories cannot be identified).
+
+    Each sampled batch gets (before the buffer's transform, see the module doc):
+    ``desired_goal`` and ``("next", "desired_goal")`` (the hindsight goal in relabeled rows),
+    ``("next", "reward")`` recomputed for **every** row as
+    ``reward_fn(("next", "achieved_goal"), ("next", "desired_goal"))`` (one reward function
+    for real and hindsight rows; it equals the stored reward when ``reward_fn`` is the env's),
+    and ``her_relabeled`` ``[B]`` bool. Storage is never written.
+
+    Args:
+        reward_fn: ``(achieved_goal [B, *G], desired_goal [B, *G]) -> [B] or [B, 1]``, e.g.
+            :func:`torchrl_ebp.her.fetch_reward` or ``torchrl_ebp.her.hand_reward(...)``.
+        strategy (str): ``"future"`` (default), ``"final"``, ``"episode"`` or ``"random"``.
+        her_ratio (float): probability to relabel each sample, ``k/(k+1)``; 0.8 (k=4).
+
+    Keyword Args:
+        prioritize (bool): draw trajectories by energy (default) or uniformly (HER).
+        alpha (float): priority exponent, 1 as in the paper.
+        rank_based (bool): priorities from the energy rank instead of its value.
+        eps (float): floor added to every energy (0: a zero-energy trajectory is never drawn).
+        beta (float, optional): if set, ``info["priority_weight"]`` = ``(M·P(i))^-β`` divided by
+            its max over the drawable trajectories (``M`` of them); TorchRL's losses read it.
+        include_incomplete (bool): also draw trajectories still being written (their energy and
+            goals so far). Defaults to ``False``.
+        energy_key, traj_key, done_key, achieved_goal_key, desired_goal_key, reward_key,
+            relabeled_key: the data keys (defaults in the signature). Goals are read from
+            ``("next", achieved_goal_key)``.
+
+    Examples:
+        >>> rb = TensorDictReplayBuffer(
+        ...     storage=LazyTensorStorage(1_000_000),
+        ...     sampler=EnergyPrioritizedSampler(her.fetch_reward, "future", 0.8),
+        ...     batch_size=256,
+        ... )
+        >>> rb.extend(collector_batch.reshape(-1))  # energy from TrajectoryEnergy
+        >>> batch = rb.sample()
+    """
+
+    def __init__(
+        self,
+        reward_fn,
+        strategy: str = "future",
+        her_ratio: float = 0.8,
+        *,
+        prioritize: bool = True,
+        alpha: float = 1.0,
+        rank_based: bool = False,
+        eps: float = 0.0,
+        beta: float | None = None,
+        include_incomplete: bool = False,
+        energy_key: NestedKey = ("next", "trajectory_energy"),
+        traj_key: NestedKey = ("collector", "traj_ids"),
+        done_key: NestedKey = ("next", "done"),
+        achieved_goal_key: NestedKey = "achieved_goal",
+        desired_goal_key: NestedKey = "desired_goal",
+        reward_key: NestedKey = ("next", "reward"),
+        relabeled_key: NestedKey = "her_relabeled",
+    ):
+        for name, value in (
+            ("alpha", alpha),
+            ("eps", eps),
+            ("beta", 0.0 if beta is None else beta),
+        ):
+            if not (value >= 0 and float(value) < float("inf")):
+                raise ValueError(f"{name} must be finite and >= 0; got {value}.")
+        self.prioritize = bool(prioritize)
+        self.alpha = float(alpha)
+        self.rank_based = bool(rank_based)
+        self.eps = float(eps)
+        self.beta = None if beta is None else float(beta)
+        self._needs_energy = self.prioritize
+        self._setup(
+            reward_fn,
+            strategy,
+            her_ratio,
+            include_incomplete=include_incomplete,
+            energy_key=energy_key,
+            traj_key=traj_key,
+            done_key=done_key,
+            achieved_goal_key=achieved_goal_key,
+            desired_goal_key=desired_goal_key,
+            reward_key=reward_key,
+            relabeled_key=relabeled_key,
+        )
+
+    def _priorities(self, drawable: torch.Tensor) -> torch.Tensor:
+        if not self.prioritize:
+            return drawable.double()
+        energy = self._index.energy
+        if self.eps:
+            energy = energy + self.eps
+        if self.rank_based:
+            order = torch.argsort(torch.where(drawable, energy, -torch.inf), descending=True)
+            rank = torch.empty_like(energy)
+            rank[order] = torch.arange(
+                1, energy.numel() + 1, dtype=energy.dtype, device=energy.device
+            )
+            energy = rank.reciprocal()
+        return torch.where(drawable, energy if self.alpha == 1 else energy.pow(self.alpha), 0.0)
+
+    def _weight_exponent(self) -> float | None:
+        return self.beta
+
+    def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        table, tables = self._check_sampleable(storage)
+        if tables.uniform and not self._warned_uniform:
+            self._warned_uniform = True
+            warnings.warn(
+                f"EnergyPrioritizedSampler: every sampleable trajectory has zero energy "
+                f"({self.energy_key!r}); sampling uniformly until one has energy.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        index = self._index
+        u_row, u_step, u_goal, u_coin = self._draws(batch_size, 2).unbind(0)
+        row = torch.searchsorted(tables.cdf, u_row, right=True)
+        length = index.length[row]
+        step = uniform_int(length, u_step)
+        self._stash_relabel(table, tables, row, step, length, u_goal, u_coin)
+        info = {} if tables.weight is None else {"priority_weight": tables.weight[row]}
+        return index.record_slots.view(-1)[
+            torch.add(step, row, alpha=index.record_slots.shape[1])
+        ], info
+
+    def _empty(self) -> None:
+        self._empty_hindsight()
+
+    def state_dict(self) -> dict[str, Any]:
+        return self._hindsight_state()
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._load_hindsight_state(state_dict)
+
+    def dumps(self, path) -> None:
+        path = Path(path).absolute()
+        path.mkdir(parents=True, exist_ok=True)
+        torch.save(self.state_dict(), path / "hindsight_sampler.pt")
+
+    def loads(self, path) -> None:
+        self.load_state_dict(torch.load(Path(path).absolute() / "hindsight_sampler.pt"))
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(strategy={self.strategy!r}, her_ratio={self.her_ratio}, "
+            f"prioritize={self.prioritize}, alpha={self.alpha}, rank_based={self.rank_based}, "
+            f"eps={self.eps}, beta={self.beta}, include_incomplete={self.include_incomplete})"
+        )
+
+
+class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
+    """HER + PER: TD-error priorities per transition in TorchRL's sum tree, then HER relabel.
+
+    The paper's PER baseline. A transition enters the tree at the max priority seen so far
+    once its trajectory is complete; slots of incomplete or overwritten trajectories have
+    zero probability (and are skipped by :meth:`update_priority`). After each loss step call
+    ``rb.update_priority(batch["index"], td_error)`` (``rb.update_tensordict_priority(batch)``
+    with a ``TensorDictReplayBuffer``); anneal ``beta`` yourself (``sampler.beta = ...``).
+    ``info["priority_weight"]`` = ``(p_i / p_min)^-β``, the weight TorchRL losses read.
+
+    Trajectory bookkeeping and relabel are those of :class:`EnergyPrioritizedSampler` (see it
+    for the keys, how trajectories are told apart and what a batch holds).
+
+    Args:
+        reward_fn, strategy, her_ratio: as for :class:`EnergyPrioritizedSampler`.
+
+    Keyword Args:
+        max_capacity (int): the storage capacity (size of the sum tree).
+        alpha (float): priority exponent, 0.6. beta (float): importance exponent, 0.4.
+        eps (float): added to every priority, 1e-8. dtype: the trees' dtype.
+        traj_key, done_key, achieved_goal_key, desired_goal_key, reward_key, relabeled_key:
+            the data keys.
+    """
+
+    def __init__(
+        self,
+        reward_fn,
+        strategy: str = "future",
+        her_ratio: float = 0.8,
+        *,
+        max_capacity: int,
+        alpha: float = 0.6,
+        beta: float = 0.4,
+        eps: float = 1e-8,
+        dtype: torch.dtype = torch.float,
+        traj_key: NestedKey = ("collector", "traj_ids"),
+        done_key: NestedKey = ("next", "done"),
+        achieved_goal_key: NestedKey = "achieved_goal",
+        desired_goal_key: NestedKey = "desired_goal",
+        reward_key: NestedKey = ("next", "reward"),
+        relabeled_key: NestedKey = "her_relabeled",
+    ):
+        PrioritizedSampler.__init__(self, max_capacity, alpha, beta, eps=eps, dtype=dtype)
+        self._setup(
+            reward_fn,
+            strategy,
+            her_ratio,
+            include_incomplete=False,
+            energy_key=("next", "trajectory_energy"),
+            traj_key=traj_key,
+            done_key=done_key,
+            achieved_goal_key=achieved_goal_key,
+            desired_goal_key=desired_goal_key,
+            reward_key=reward_key,
+            relabeled_key=relabeled_key,
+        )
+
+    def mark_update(self, index, *, storage: Storage | None = None) -> None:
+        if storage is not None:
+            self._maybe_init_from_storage(storage)
+        super().mark_update(index, storage=storage)
+
+    def _apply(self, result: WriteResult) -> None:
+        super()._apply(result)
+        device = self.device
+        removed = result.removed.to(device)
+        if removed.numel():
+            self._sum_tree[removed] = torch.zeros(removed.numel(), dtype=self.dtype, device=device)
+            self._min_tree[removed] = torch.full(
+                (removed.numel(),), torch.finfo(self.dtype).max, dtype=self.dtype, device=device
+            )
+        if result.completed.numel():
+            slots = self._index.slots_of(result.completed).to(device)
+            PrioritizedSampler.update_priority(self, slots, self.default_priority)
+
+    @torch.no_grad()
+    def update_priority(self, index, priority, *, storage: Storage | None = None) -> None:
+        """Sets the priorities of the slots that still hold a complete, intact trajectory."""
+        if self._index is None:
+            return
+        index = torch.as_tensor(index, dtype=torch.long).reshape(-1)
+        keep = self._index.is_sampleable_slot(index.to(self._index.device)).to(index.device)
+        priority = torch.as_tensor(priority)
+        if priority.numel() > 1:
+            priority = priority.reshape(-1)[keep.to(priority.device)]
+        if keep.any():
+            PrioritizedSampler.update_priority(self, index[keep], priority, storage=storage)
+
+    def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        table, tables = self._check_sampleable(storage)
+        index, device = self._index, self.device
+        n = len(storage)
+        if device.type == "cuda":
+            bounds = (
+                torch.zeros((), dtype=torch.long, device=device),
+                torch.full((), n, device=device),
+            )
+        else:
+            bounds = (0, n)
+        p_sum = float(self._sum_tree.query(*bounds))
+        p_min = float(self._min_tree.query(*bounds))
+        if not p_sum > 0:
+            raise RuntimeError(
+                "HERPrioritizedSampler: every priority is zero; keep eps > 0 so that a zero "
+                "TD error leaves a transition drawable."
+            )
+        u_slot, u_goal, u_coin = self._draws(batch_size, 1).unbind(0)
+        slot, priority = self._scan(u_slot.to(device) * p_sum, p_sum, n)
+        weight = (priority / p_min).pow(-self._beta)
+        slot = slot.to(index.device)
+        row, step = index.slot_record[slot], index.slot_step[slot]
+        self._stash_relabel(table, tables, row, step, index.length[row], u_goal, u_coin)
+        return slot, {"priority_weight": weight}
+
+    def _scan(self, mass: torch.Tensor, p_sum: float, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[B]`` slots drawn from the sum tree at ``mass`` ``[B]`` in ``[0, p_sum)``, and their
+        priorities."""
+        device = self.device
+
+        def scan(mass):
+            slot = torch.as_tensor(
+                self._sum_tree.scan_lower_bound(mass.to(self.dtype)), device=device
+            )
+            return slot.reshape(-1).clamp_max_(n - 1)
+
+        slot = scan(mass)
+        priority = torch.as_tensor(self._sum_tree[slot], device=device)
+        redraw = priority <= 0
+        while redraw.any():
+            # rounding in the tree can land a draw on a zero-priority slot: draw those again
+            todo = redraw.nonzero().squeeze(-1)
+            slot[todo] = scan(uniforms((todo.numel(),), self._rng, device) * p_sum)
+            priority = torch.as_tensor(self._sum_tree[slot], device=device)
+            redraw = priority <= 0
+        return slot, priority
+
+    def _empty(self) -> None:
+        PrioritizedSampler._empty(self)
+        self._empty_hindsight()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**PrioritizedSampler.state_dict(self), **self._hindsight_state()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        PrioritizedSampler.load_state_dict(self, state_dict)
+        self._load_hindsight_state(state_dict)
+
+    def dumps(self, path) -> None:
+        path = Path(path).absolute()
+        path.mkdir(parents=True, exist_ok=True)
+        every = torch.arange(self._max_capacity, device=self.device)
+        state = {
+            **self._hindsight_state(),
+            "sum_tree": torch.as_tensor(self._sum_tree[every]).cpu(),
+            "min_tree": torch.as_tensor(self._min_tree[every]).cpu(),
+            "alpha": self._alpha,
+            "beta": self._beta,
+            "eps": self._eps,
+            "max_priority": self._max_priority,
+        }
+        torch.save(state, path / "her_prioritized_sampler.pt")
+
+    def loads(self, path) -> None:
+        state = torch.load(Path(path).absolute() / "her_prioritized_sampler.pt")
+        if state["sum_tree"].numel() != self._max_capacity:
+            raise RuntimeError(
+                f"Cannot load the trees of a capacity-{state['sum_tree'].numel()} sampler into a "
+                f"capacity-{self._max_capacity} one."
+            )
+        every = torch.arange(self._max_capacity, device=self.device)
+        self._sum_tree[every] = state["sum_tree"].to(self.device, self.dtype)
+        self._min_tree[every] = state["min_tree"].to(self.device, self.dtype)
+        self._alpha, self._beta, self._eps = state["alpha"], state["beta"], state["eps"]
+        self._max_priority = state["max_priority"]
+        self._load_hindsight_state(state)
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(strategy={self.strategy!r}, her_ratio={self.her_ratio}, "
+            f"alpha={self._alpha}, beta={self._beta}, eps={self._eps})"
+        )

@@ -1,0 +1,291 @@
+"""Storage-slot ↔ trajectory bookkeeping for samplers over a flat ring buffer.
+
+A flat TorchRL storage holds one env step per slot; frames of several envs may be
+interleaved and a trajectory may span several writes. :class:`TrajectoryIndex` keeps, with
+pure tensor ops, which trajectory ("record") owns each slot, at which step, and which
+records are whole. The samplers of :mod:`torchrl_ebp.sampler` draw from it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import torch
+
+__all__ = ["TrajectoryIndex", "WriteResult"]
+
+
+class WriteResult(NamedTuple):
+    """What a write changed in the sampleable set (complete, intact records).
+
+    Attributes:
+        completed: ``[c]`` long, record rows that became sampleable.
+        removed: ``[r]`` long, storage slots that left the sampleable set.
+    """
+
+    completed: torch.Tensor
+    removed: torch.Tensor
+
+
+class TrajectoryIndex:
+    """Which trajectory owns each slot of a flat ring buffer of capacity ``N``.
+
+    Per storage slot:
+
+    - ``slot_record`` ``[N]`` long: record row owning the slot, ``-1`` if none;
+    - ``slot_step`` ``[N]`` long: step of the slot within its record.
+
+    Per record row (a table of ``K`` rows that grows on demand, rows are recycled):
+
+    - ``record_slots`` ``[K, L]`` long: slot of step ``t`` for ``t < length`` (``L`` grows
+      when a longer trajectory appears);
+    - ``length`` ``[K]`` long, ``open`` ``[K]`` bool (its last step is not written yet),
+      ``valid`` ``[K]`` bool (no slot of it was overwritten), ``energy`` ``[K]`` float64
+      (the energy read at its latest step), ``key`` ``[K]`` long (external trajectory id).
+
+    A record is *sampleable* when ``valid & ~open``. Overwriting any slot of a record
+    clears ``valid`` for good. An invalid record that is still open keeps absorbing the
+    rest of its trajectory, so that tail is never taken for a new trajectory; its row is
+    recycled once it closes.
+
+    Writes (:meth:`write`) cost ``O(n log n)`` for ``n`` rows plus ``O(K)`` vector work
+    (finding the open and free rows); nothing of size ``N`` is touched.
+
+    Args:
+        capacity (int): number of storage slots ``N``.
+        device (torch.device, optional): where the tables live (the storage's device).
+        records (int, optional): initial number of record rows ``K``.
+        max_length (int, optional): initial trajectory length ``L`` of the table.
+    """
+
+    def __init__(
+        self,
+        capacity: int,
+        device: torch.device | str | None = None,
+        *,
+        records: int = 1024,
+        max_length: int = 64,
+    ):
+        self.capacity = int(capacity)
+        self.device = torch.device("cpu" if device is None else device)
+        self._records = int(records)
+        self._max_length = int(max_length)
+        self.keyed: bool | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forgets every record (the storage was emptied)."""
+        N, K, L, d = self.capacity, self._records, self._max_length, self.device
+        self.slot_record = torch.full((N,), -1, dtype=torch.long, device=d)
+        self.slot_step = torch.zeros(N, dtype=torch.long, device=d)
+        self.record_slots = torch.full((K, L), -1, dtype=torch.long, device=d)
+        self.length = torch.zeros(K, dtype=torch.long, device=d)
+        self.open = torch.zeros(K, dtype=torch.bool, device=d)
+        self.valid = torch.zeros(K, dtype=torch.bool, device=d)
+        self.energy = torch.zeros(K, dtype=torch.float64, device=d)
+        self.key = torch.zeros(K, dtype=torch.long, device=d)
+
+    # ---- queries ----------------------------------------------------------------------------
+    def sampleable(self, include_incomplete: bool = False) -> torch.Tensor:
+        """``[M]`` long rows of the records that may be drawn, in row order."""
+        mask = self.valid if include_incomplete else self.valid & ~self.open
+        return (mask & (self.length > 0)).nonzero().squeeze(-1)
+
+    def slots_of(self, rows: torch.Tensor) -> torch.Tensor:
+        """``[sum(length[rows])]`` long, the slots of ``rows`` (``[m]``), row by row."""
+        slots = self.record_slots[rows]
+        steps = torch.arange(slots.shape[-1], device=self.device)
+        return slots[steps < self.length[rows].unsqueeze(-1)]
+
+    def is_sampleable_slot(self, slots: torch.Tensor) -> torch.Tensor:
+        """``[n]`` bool: whether each slot belongs to a complete, intact record."""
+        record = self.slot_record[slots]
+        row = record.clamp_min(0)
+        return (record >= 0) & self.valid[row] & ~self.open[row]
+
+    # ---- writes -----------------------------------------------------------------------------
+    def invalidate(self, slots: torch.Tensor) -> torch.Tensor:
+        """Marks ``slots`` ``[n]`` overwritten; returns the slots that left the sampleable set."""
+        record = self.slot_record[slots]
+        owners = record[record >= 0].unique()
+        self.slot_record[slots] = -1
+        removed = self.slots_of(owners[self.valid[owners] & ~self.open[owners]])
+        self.valid[owners] = False
+        self._release(owners[~self.open[owners]])
+        return removed
+
+    def abandon(self, slots: torch.Tensor) -> torch.Tensor:
+        """Invalidates ``slots`` whose new content could not be read, and every open record.
+
+        Used when a write fails: the open trajectories may have lost steps in it, so none of
+        them may ever become sampleable. Returns the slots that left the sampleable set.
+        """
+        removed = self.invalidate(slots.to(self.device))
+        self.valid &= ~self.open
+        return removed
+
+    def write(
+        self,
+        slots: torch.Tensor,
+        done: torch.Tensor,
+        key: torch.Tensor | None = None,
+        energy: torch.Tensor | None = None,
+        *,
+        lost_prefix: bool = False,
+    ) -> WriteResult:
+        """Records ``n`` new rows written at ``slots``.
+
+        Args:
+            slots: ``[n]`` long, distinct storage slots, in the order of the written data.
+            done: ``[n]`` bool, the step ends its trajectory.
+            key: ``[n]`` long trajectory ids, or ``None``: the rows are then one stream in
+                time order that continues the previous write's stream.
+            energy: ``[n]`` float, the energy to keep for a record when this row is its latest.
+            lost_prefix: the rows are the tail of a write that overwrote its own beginning,
+                so the first trajectory of a stream (``key is None``) lost its start.
+
+        Returns:
+            :class:`WriteResult`.
+        """
+        n = slots.numel()
+        slots = slots.to(self.device)
+        removed = self.invalidate(slots)
+        if n == 0:
+            return WriteResult(torch.zeros(0, dtype=torch.long, device=self.device), removed)
+        done = done.to(self.device)
+        if key is None:
+            order = None
+            new_group = torch.zeros(n, dtype=torch.bool, device=self.device)
+            new_group[0] = True
+            key = torch.zeros(n, dtype=torch.long, device=self.device)
+        else:
+            # group rows by trajectory id, keeping the written (time) order within a group
+            key, order = torch.sort(key.to(self.device), stable=True)
+            slots, done = slots[order], done[order]
+            new_group = torch.ones(n, dtype=torch.bool, device=self.device)
+            new_group[1:] = key[1:] != key[:-1]
+        # a segment: rows of one id up to and including a done
+        boundary = new_group.clone()
+        boundary[1:] |= done[:-1]
+        start = boundary.nonzero().squeeze(-1)  # [S]
+        seg_len = torch.diff(start, append=start.new_tensor([n]))
+        seg = boundary.cumsum(0) - 1  # [n]
+        last = start + seg_len - 1
+        seg_key = key[start]
+
+        record = self._continued_records(seg_key, new_group[start])
+        new = (record < 0).nonzero().squeeze(-1)
+        if new.numel():
+            rows = self._allocate(new.numel())
+            record[new] = rows
+            self.key[rows] = seg_key[new]
+            self.length[rows] = 0
+            self.open[rows] = True
+            self.valid[rows] = True
+            self.energy[rows] = 0
+        if lost_prefix:
+            self.valid[record[0]] = False
+
+        base = self.length[record]
+        self._ensure_length(int((base + seg_len).max()))
+        step = base[seg] + torch.arange(n, device=self.device) - start[seg]
+        row = record[seg]
+        self.record_slots[row, step] = slots
+        self.slot_record[slots] = row
+        self.slot_step[slots] = step
+        self.length[record] = base + seg_len
+        if energy is not None:
+            energy = energy.to(self.device, torch.float64)
+            self.energy[record] = (energy if order is None else energy[order])[last]
+
+        closed = record[done[last]]
+        self.open[closed] = False
+        intact = self.valid[closed]
+        self._release(closed[~intact])
+        return WriteResult(closed[intact], removed)
+
+    def _continued_records(self, seg_key: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
+        """``[S]`` long: the open record each segment continues, ``-1`` for a new one.
+
+        Only the first segment of an id can continue an open record with that id.
+        """
+        record = torch.full_like(seg_key, -1)
+        open_rows = self.open.nonzero().squeeze(-1)
+        if open_rows.numel() == 0:
+            return record
+        open_keys, perm = torch.sort(self.key[open_rows])
+        candidates = first.nonzero().squeeze(-1)
+        pos = torch.searchsorted(open_keys, seg_key[candidates]).clamp_max(open_keys.numel() - 1)
+        hit = open_keys[pos] == seg_key[candidates]
+        record[candidates[hit]] = open_rows[perm[pos[hit]]]
+        return record
+
+    def _allocate(self, m: int) -> torch.Tensor:
+        free = (~(self.open | self.valid)).nonzero().squeeze(-1)
+        if free.numel() < m:
+            K = self.length.numel()
+            self._grow_records(max(2 * K, K + m - free.numel()))
+            free = (~(self.open | self.valid)).nonzero().squeeze(-1)
+        return free[:m]
+
+    def _release(self, rows: torch.Tensor) -> None:
+        """Detaches the slots still owned by dead ``rows`` so the rows can be recycled."""
+        slots = self.slots_of(rows)
+        owner = rows.repeat_interleave(self.length[rows])
+        slots = slots[self.slot_record[slots] == owner]
+        self.slot_record[slots] = -1
+
+    def _grow_records(self, K: int) -> None:
+        extra = K - self.length.numel()
+
+        def pad(t: torch.Tensor, value) -> torch.Tensor:
+            return torch.cat([t, t.new_full((extra, *t.shape[1:]), value)])
+
+        self.record_slots = pad(self.record_slots, -1)
+        self.length = pad(self.length, 0)
+        self.open = pad(self.open, False)
+        self.valid = pad(self.valid, False)
+        self.energy = pad(self.energy, 0)
+        self.key = pad(self.key, 0)
+
+    def _ensure_length(self, L: int) -> None:
+        current = self.record_slots.shape[1]
+        if L <= current:
+            return
+        L = max(L, 2 * current)
+        extra = self.record_slots.new_full((self.record_slots.shape[0], L - current), -1)
+        self.record_slots = torch.cat([self.record_slots, extra], 1)
+
+    # ---- checkpointing ----------------------------------------------------------------------
+    _TENSORS = (
+        "slot_record",
+        "slot_step",
+        "record_slots",
+        "length",
+        "open",
+        "valid",
+        "energy",
+        "key",
+    )
+
+    def state_dict(self) -> dict[str, Any]:
+        state = {name: getattr(self, name).clone() for name in self._TENSORS}
+        state.update(capacity=self.capacity, keyed=self.keyed)
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state["capacity"] != self.capacity:
+            raise RuntimeError(
+                f"TrajectoryIndex: cannot load the state of a capacity-{state['capacity']} buffer "
+                f"into a capacity-{self.capacity} one."
+            )
+        for name in self._TENSORS:
+            setattr(self, name, state[name].to(self.device).clone())
+        self.keyed = state["keyed"]
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(capacity={self.capacity}, records={self.length.numel()}, "
+            f"sampleable={self.sampleable().numel()}, open={int(self.open.sum())}, "
+            f"device={self.device})"
+        )
