@@ -374,7 +374,7 @@ class EnergyPrioritizedSampler(_Hindsight, Sampler):
 
     Draws a trajectory ``i`` with ``P(i) = p_i / Σ_j p_j`` over the complete, intact
     trajectories of the buffer, ``p_i = (E_i + eps)^α`` (or ``(1/rank(E_i + eps))^α`` with
-    ``rank_based``, rank 1 for the highest energy, ties by age), then a step uniformly within
+    ``rank_based``, rank 1 for the highest energy, ties by record row), then a step uniformly within
     it, then relabels its goal (module :mod:`torchrl_ebp.her`). With every sampleable energy
     zero it draws uniformly and warns once. ``prioritize=False`` is uniform HER (uniform
     trajectory, uniform step) through the same code path.
@@ -482,7 +482,9 @@ class EnergyPrioritizedSampler(_Hindsight, Sampler):
         if self.eps:
             energy = energy + self.eps
         if self.rank_based:
-            order = torch.argsort(torch.where(drawable, energy, -torch.inf), descending=True)
+            order = torch.argsort(
+                torch.where(drawable, energy, -torch.inf), descending=True, stable=True
+            )
             rank = torch.empty_like(energy)
             rank[order] = torch.arange(
                 1, energy.numel() + 1, dtype=energy.dtype, device=energy.device

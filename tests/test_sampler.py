@@ -1,0 +1,479 @@
+"""The hindsight samplers in stock TorchRL buffers: distribution, buffer handling, hooks, state."""
+
+from __future__ import annotations
+
+import math
+import pickle
+import warnings
+
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from torchrl.data import (
+    LazyMemmapStorage,
+    LazyTensorStorage,
+    ListStorage,
+    ReplayBuffer,
+    TensorDictReplayBuffer,
+)
+
+from torchrl_ebp import EnergyPrioritizedSampler, HERPrioritizedSampler
+
+EPISODES = [[5, 3, 7, 4], [4, 6, 2], [2, 8, 1, 3]]  # 3 envs, unequal lengths, interleaved
+
+
+def _rb(
+    sampler, capacity=1000, storage=LazyTensorStorage, buffer=TensorDictReplayBuffer, seed=0, **kw
+):
+    rb = buffer(storage=storage(capacity), sampler=sampler, **kw)
+    rb.set_rng(torch.Generator().manual_seed(seed))
+    return rb
+
+
+def _traj(batch):
+    return batch["achieved_goal"][:, 0].long()
+
+
+def _chi2_critical(df: int, z: float = 3.719) -> float:
+    """Upper quantile of chi2(df) at the normal quantile ``z`` (3.719: p = 1e-4).
+
+    Wilson-Hilferty: (chi2/df)^(1/3) is close to normal with mean 1 - 2/(9 df) and variance
+    2/(9 df); the quantile is within 1% of the exact one for df >= 3 (scipy is not installed).
+    """
+    a = 2 / (9 * df)
+    return df * (1 - a + z * math.sqrt(a)) ** 3
+
+
+def _chi2(counts: torch.Tensor, probs: torch.Tensor) -> tuple[float, float]:
+    """Pearson's statistic over the cells with a positive probability, and its critical value."""
+    counts, probs = counts.double(), probs.double()
+    keep = probs > 0
+    n = counts.sum()
+    expected = n * probs[keep] / probs[keep].sum()
+    stat = ((counts[keep] - expected) ** 2 / expected).sum().item()
+    return stat, _chi2_critical(int(keep.sum()) - 1)
+
+
+def _energy_of(energies):
+    return lambda i: energies[i]
+
+
+def _trajectory_frequencies(rb, n_traj, draws=200_000):
+    batch = rb.sample(draws)
+    return torch.bincount(_traj(batch), minlength=n_traj), batch
+
+
+# ---- distribution ------------------------------------------------------------------------------
+ENERGIES = [3.0, 0.0, 1.0, 7.5, 0.25, 2.0, 0.0, 5.0, 1.5, 4.0, 0.5, 6.0]
+EPISODES_12 = [[5, 3, 7, 4], [4, 6, 2, 6], [2, 8, 1, 3]]
+
+
+@pytest.mark.parametrize(
+    "kwargs, priority",
+    [
+        ({}, lambda e: e),
+        ({"alpha": 0.5}, lambda e: e**0.5),
+        ({"eps": 0.5}, lambda e: e + 0.5),
+        ({"prioritize": False}, lambda e: torch.ones_like(e)),
+        # rank 1 = highest energy; the two zero energies share the last ranks
+        ({"rank_based": True}, lambda e: 1 / (torch.argsort(torch.argsort(-e, stable=True)) + 1.0)),
+    ],
+)
+def test_trajectory_frequencies(make_frames, reward_fn, kwargs, priority):
+    rb = _rb(EnergyPrioritizedSampler(reward_fn, **kwargs))
+    rb.extend(make_frames(EPISODES_12, energy=_energy_of(ENERGIES)))
+    counts, batch = _trajectory_frequencies(rb, len(ENERGIES))
+    probs = priority(torch.tensor(ENERGIES, dtype=torch.float64))
+    if kwargs.get("rank_based"):
+        zeros = torch.tensor(ENERGIES) == 0
+        # which zero-energy trajectory gets which last rank is arbitrary: pool them
+        counts = torch.cat([counts[~zeros], counts[zeros].sum(0, keepdim=True)])
+        probs = torch.cat([probs[~zeros], probs[zeros].sum(0, keepdim=True)])
+    stat, critical = _chi2(counts, probs)
+    assert stat < critical
+    assert (counts[probs == 0] == 0).all()  # zero priority: never drawn
+    if not kwargs:
+        assert counts[torch.tensor(ENERGIES) == 0].sum() == 0
+
+
+def test_steps_uniform_within_trajectory(make_frames, reward_fn):
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    rb.extend(make_frames([[7, 3], [5]], energy=_energy_of([1.0, 2.0, 4.0])))
+    batch = rb.sample(200_000)
+    cell = _traj(batch) * 8 + batch["step"]  # (traj, step) cells
+    counts = torch.bincount(cell, minlength=24)
+    lengths = torch.tensor([7, 5, 3])  # ids in order of start: env 0 -> 0, env 1 -> 1, env 0 -> 2
+    energy = torch.tensor([1.0, 2.0, 4.0])
+    probs = torch.zeros(24, dtype=torch.float64)
+    for i in range(3):
+        probs[i * 8 : i * 8 + lengths[i]] = energy[i] / energy.sum() / lengths[i]
+    stat, critical = _chi2(counts, probs)
+    assert stat < critical
+    assert (counts[probs == 0] == 0).all()
+
+
+def test_all_zero_energies_fall_back_to_uniform_and_warn_once(make_frames, reward_fn):
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    rb.extend(make_frames(EPISODES, energy=lambda i: 0.0))  # 11 trajectories
+    with pytest.warns(RuntimeWarning, match="zero energy") as record:
+        counts, batch = _trajectory_frequencies(rb, 11)
+        rb.sample(10)
+    assert len([w for w in record if "zero energy" in str(w.message)]) == 1
+    assert not torch.isnan(batch["next", "reward"]).any()
+    stat, critical = _chi2(counts, torch.ones(11))
+    assert stat < critical
+    # once a trajectory has energy, it gets all the mass
+    rb.extend(make_frames([[4]], first_id=20, energy=lambda i: 2.0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert (_traj(rb.sample(1000)) == 20).all()
+
+
+def test_priority_weight(make_frames, reward_fn):
+    beta = 0.6
+    rb = _rb(EnergyPrioritizedSampler(reward_fn, beta=beta))
+    rb.extend(make_frames(EPISODES_12, energy=_energy_of(ENERGIES)))
+    batch = rb.sample(5000)
+    energy = torch.tensor(ENERGIES, dtype=torch.float64)
+    p = energy / energy.sum()
+    drawable = p > 0
+    # (N P_i)^-β / max over the drawable trajectories
+    w = (drawable.sum() * p) ** -beta
+    w = w / w[drawable].max()
+    assert torch.allclose(batch["priority_weight"].double(), w[_traj(batch)], rtol=1e-5)
+    assert batch["priority_weight"].max() <= 1
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    rb.extend(make_frames(EPISODES_12))
+    assert "priority_weight" not in rb.sample(4).keys()  # no weights unless beta is set
+
+
+def test_ddpg_loss_reads_the_weight_key():
+    from torchrl.objectives import DDPGLoss
+
+    assert DDPGLoss._AcceptedKeys().priority_weight == "priority_weight"
+
+
+def test_equal_seeds_equal_batches(make_frames, reward_fn):
+    batches = []
+    for _ in range(2):
+        rb = _rb(EnergyPrioritizedSampler(reward_fn), seed=3)
+        rb.extend(make_frames(EPISODES))
+        batches.append(rb.sample(256))
+    assert torch.equal(batches[0]["index"], batches[1]["index"])
+    assert torch.equal(batches[0]["desired_goal"], batches[1]["desired_goal"])
+
+
+# ---- buffer handling ---------------------------------------------------------------------------
+def _check_batch(rb, batch):
+    """Every sampled step belongs to a trajectory that is whole in storage right now."""
+    stored = rb.storage[:].cpu()
+    traj, t, length = _traj(batch), batch["step"], batch["length"]
+    stored_traj = stored["achieved_goal"][:, 0].long()
+    # frames are unique, so T copies of the id in storage = all T steps of the trajectory
+    copies = (stored_traj.unsqueeze(0) == traj.unsqueeze(1)).sum(1)
+    assert (copies == length).all(), "an overwritten or incomplete trajectory was sampled"
+    assert torch.equal(stored["achieved_goal"][batch["index"]], batch["achieved_goal"])
+    relabeled = batch["her_relabeled"]
+    goal = batch["desired_goal"][relabeled]
+    assert (goal[:, 0].long() == traj[relabeled]).all(), "goal from a foreign trajectory"
+    g_t = goal[:, 1].long()
+    assert ((g_t > t[relabeled]) & (g_t <= length[relabeled])).all()
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    capacity=st.integers(4, 60),
+    episodes=st.lists(
+        st.lists(st.integers(1, 12), min_size=1, max_size=12), min_size=1, max_size=4
+    ),
+    chunks=st.lists(st.integers(1, 70), min_size=1, max_size=12),
+    keyed=st.booleans(),
+    arm=st.sampled_from(["ebp", "uniform", "per"]),
+)
+def test_buffer_handling(make_frames, reward_fn, capacity, episodes, chunks, keyed, arm):
+    """Wrap laps, interleaved envs, trajectories split across extends, extends larger than the
+    buffer (done flags only), capacities that are not a multiple of any length."""
+    if not keyed:
+        episodes = episodes[:1]
+    frames = make_frames(episodes)
+    if not keyed:
+        frames = frames.exclude(("collector", "traj_ids"))
+    sampler = {
+        "ebp": lambda: EnergyPrioritizedSampler(reward_fn),
+        "uniform": lambda: EnergyPrioritizedSampler(reward_fn, prioritize=False),
+        "per": lambda: HERPrioritizedSampler(reward_fn, max_capacity=capacity),
+    }[arm]()
+    rb = _rb(sampler, capacity)
+    position = 0
+    for size in chunks * 3:
+        if keyed:
+            size = min(size, capacity)
+        chunk = frames[position : position + size]
+        if not chunk.numel():
+            break
+        position += chunk.numel()
+        rb.extend(chunk)
+        if rb.storage._storage is None or not sampler._sampleable_count(rb.storage, 1):
+            with pytest.raises(RuntimeError, match="no complete trajectory"):
+                rb.sample(8)
+            continue
+        batch = rb.sample(64)
+        _check_batch(rb, batch)
+
+
+def test_oversized_extend_with_ids_raises(make_frames, reward_fn):
+    rb = _rb(EnergyPrioritizedSampler(reward_fn), capacity=10)
+    rb.extend(make_frames([[4, 4]]))
+    with pytest.raises(ValueError, match="overflowed the storage"):
+        rb.extend(make_frames([[6, 6]], first_id=2))
+    with pytest.raises(RuntimeError, match="no complete trajectory"):
+        rb.sample(4)
+
+
+def test_oversized_extend_with_done_flags(make_frames, reward_fn):
+    rb = _rb(EnergyPrioritizedSampler(reward_fn), capacity=12)
+    frames = make_frames([[3, 5, 4, 6]]).exclude(("collector", "traj_ids"))  # 18 frames
+    rb.extend(frames)
+    # the last 12 frames land: 2 steps of trajectory 1 (dropped: its start is gone), then 2, 3
+    batch = rb.sample(2000)
+    assert set(_traj(batch).tolist()) == {2, 3}
+    _check_batch(rb, batch)
+
+
+def test_incomplete_trajectories(make_frames, reward_fn):
+    frames = make_frames([[6], [4]])  # ids 0 (6 steps), 1 (4 steps), interleaved
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    rb.extend(frames[:6])  # 3 steps of each
+    with pytest.raises(RuntimeError, match="no complete trajectory"):
+        rb.sample(4)
+    rb_open = _rb(EnergyPrioritizedSampler(reward_fn, include_incomplete=True))
+    rb_open.extend(frames[:6])
+    batch = rb_open.sample(2000)
+    assert set(_traj(batch).tolist()) == {0, 1}
+    relabeled = batch["her_relabeled"]
+    assert (batch["desired_goal"][relabeled, 1] <= 3).all()  # goals within the written part
+    rb.extend(frames[6:9])  # traj 1 ends
+    assert set(_traj(rb.sample(500)).tolist()) == {1}
+
+
+@pytest.mark.parametrize("buffer", [TensorDictReplayBuffer, ReplayBuffer])
+@pytest.mark.parametrize("storage", [LazyTensorStorage, LazyMemmapStorage])
+@pytest.mark.parametrize("arm", ["ebp", "per"])
+def test_stock_buffers_and_storages(make_frames, reward_fn, buffer, storage, arm, tmp_path):
+    make_storage = (
+        storage if storage is LazyTensorStorage else lambda n: storage(n, scratch_dir=tmp_path)
+    )
+    if arm == "ebp":
+        sampler = EnergyPrioritizedSampler(reward_fn)
+    else:
+        sampler = HERPrioritizedSampler(reward_fn, max_capacity=64)
+    rb = _rb(sampler, 64, storage=make_storage, buffer=buffer, batch_size=32)
+    frames = make_frames(EPISODES)
+    for start in range(0, frames.numel(), 7):
+        rb.extend(frames[start : start + 7])
+    batch, info = rb.sample(return_info=True)
+    assert batch.batch_size == (32,) and batch["her_relabeled"].dtype == torch.bool
+    batch.set("index", info["index"])
+    _check_batch(rb, batch)
+    # storage stays raw
+    stored = rb.storage[:]
+    assert (stored["desired_goal"][:, 1:] == torch.tensor([-1.0, 7.0])).all()
+
+
+class _GoalScaler:
+    """A buffer transform that records what it sees and rewrites the goal."""
+
+    def __init__(self):
+        self.seen = []
+
+    def __call__(self, td):
+        self.seen.append((td["desired_goal"].clone(), td["her_relabeled"].clone()))
+        td["desired_goal"] = td["desired_goal"] * 10
+        return td
+
+
+@pytest.mark.parametrize("buffer", [TensorDictReplayBuffer, ReplayBuffer])
+def test_buffer_transform_sees_relabeled_goals(make_frames, reward_fn, buffer):
+    transform = _GoalScaler()
+    rb = _rb(EnergyPrioritizedSampler(reward_fn, her_ratio=1.0), buffer=buffer, transform=transform)
+    rb.extend(make_frames(EPISODES))
+    batch = rb.sample(256)
+    ((goal, relabeled),) = transform.seen
+    assert relabeled.all()
+    assert (goal[:, 1] >= 1).all()  # relabeled goals (traj, t' >= 1), not the stored (traj, -1)
+    # the transform's output is what the batch holds: nothing overwrote it after the transform
+    assert torch.equal(batch["desired_goal"], goal * 10)
+
+
+def test_prefetch_threads(make_frames, reward_fn):
+    rb = _rb(EnergyPrioritizedSampler(reward_fn), batch_size=64, prefetch=3)
+    rb.extend(make_frames(EPISODES))
+    for _ in range(10):
+        batch = rb.sample()
+        batch.set("index", batch["index"])
+        _check_batch(rb, batch)
+
+
+def test_empty_resets(make_frames, reward_fn):
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    rb.extend(make_frames(EPISODES))
+    rb.empty()
+    with pytest.raises(RuntimeError, match="empty replay buffer"):
+        rb.sample(4)
+    rb.extend(make_frames([[3]], first_id=50))
+    assert set(_traj(rb.sample(100)).tolist()) == {50}
+
+
+def test_pickle(make_frames, reward_fn):
+    sampler = EnergyPrioritizedSampler(reward_fn)
+    rb = _rb(sampler)
+    rb.extend(make_frames(EPISODES))
+    rb.sample(4)
+    clone = pickle.loads(pickle.dumps(sampler))
+    assert torch.equal(clone._index.record_slots, sampler._index.record_slots)
+    assert clone._set_sample_names("untouched") == "untouched"
+
+
+# ---- checkpoints -------------------------------------------------------------------------------
+def _arms(reward_fn, capacity):
+    return {
+        "ebp": lambda: EnergyPrioritizedSampler(reward_fn, beta=0.4),
+        "uniform": lambda: EnergyPrioritizedSampler(reward_fn, "random", prioritize=False),
+        "per": lambda: HERPrioritizedSampler(reward_fn, "episode", max_capacity=capacity),
+    }
+
+
+@pytest.mark.parametrize("arm", ["ebp", "uniform", "per"])
+@pytest.mark.parametrize("how", ["dumps", "state_dict"])
+def test_round_trip(make_frames, reward_fn, arm, how, tmp_path):
+    capacity = 40
+    make = _arms(reward_fn, capacity)[arm]
+    rb = _rb(make(), capacity, storage=LazyMemmapStorage, seed=7)
+    frames = make_frames(EPISODES + [[9, 2, 5]], energy=lambda i: 1.0 + (i * 7) % 4)
+    rb.extend(frames[:30])
+    rb.extend(frames[30:55])  # wraps, leaves open trajectories
+    if arm == "per":
+        batch = rb.sample(16)
+        rb.update_priority(
+            batch["index"], torch.rand(16, generator=torch.Generator().manual_seed(1))
+        )
+    rb.sample(16)
+    fresh = _rb(make(), capacity, storage=LazyMemmapStorage, seed=99)
+    if how == "dumps":
+        rb.dumps(tmp_path / "rb")
+        fresh.loads(tmp_path / "rb")
+    else:
+        fresh.load_state_dict(rb.state_dict())
+    for target in (rb, fresh):
+        target.extend(frames[55:])  # the open trajectories complete on both
+    a, b = rb.sample(64), fresh.sample(64)
+    for key in ("index", "desired_goal", "her_relabeled", ("next", "reward")):
+        assert torch.equal(a[key], b[key]), key
+    if arm != "uniform":
+        assert torch.equal(a["priority_weight"], b["priority_weight"])
+
+
+# ---- HER + PER ---------------------------------------------------------------------------------
+def test_per_priorities(make_frames, reward_fn):
+    capacity = 30
+    sampler = HERPrioritizedSampler(reward_fn, max_capacity=capacity, alpha=1.0, beta=0.4)
+    rb = _rb(sampler, capacity)
+    frames = make_frames([[5, 5, 5, 5, 5, 5, 5, 5]])  # 40 frames, ids 0..7
+    rb.extend(frames[:12])  # 0, 1 complete, 2 open
+    batch = rb.sample(4000)
+    assert set(_traj(batch).tolist()) == {0, 1}
+    # new transitions enter at the max priority: uniform over the 10 complete steps
+    stat, critical = _chi2(torch.bincount(batch["index"], minlength=10), torch.ones(10))
+    assert stat < critical
+    assert torch.allclose(batch["priority_weight"], torch.ones(4000))
+    # the learner's priorities change the distribution; updates to open slots are ignored
+    rb.update_priority(torch.tensor([3, 10, 11]), torch.tensor([9.0, 100.0, 100.0]))
+    counts = torch.bincount(rb.sample(20_000)["index"], minlength=12)
+    probs = torch.ones(12)
+    probs[3], probs[10:] = 9.0, 0.0
+    stat, critical = _chi2(counts, probs)
+    assert stat < critical and counts[10:].sum() == 0
+    # traj 2 completes at the max priority seen (100 was rejected, so 9)
+    rb.extend(frames[12:15])
+    counts = torch.bincount(rb.sample(20_000)["index"], minlength=15)
+    probs = torch.ones(15)
+    probs[3], probs[10:15] = 9.0, 9.0
+    stat, critical = _chi2(counts, probs)
+    assert stat < critical
+    # wrapping over slots 0-9 removes trajectories 0 and 1 for good
+    rb.extend(frames[15:40])
+    for _ in range(5):
+        _check_batch(rb, rb.sample(256))
+    assert set(_traj(rb.sample(2000)).tolist()) == {2, 3, 4, 5, 6, 7}
+
+
+def test_per_tensordict_priority_update(make_frames, reward_fn):
+    rb = _rb(HERPrioritizedSampler(reward_fn, max_capacity=100), 100, batch_size=32)
+    rb.extend(make_frames(EPISODES))
+    batch = rb.sample()
+    batch.set("td_error", torch.rand(32))
+    rb.update_tensordict_priority(batch)
+    assert "priority_weight" in rb.sample().keys()
+
+
+# ---- errors ------------------------------------------------------------------------------------
+def test_errors(make_frames, reward_fn):
+    with pytest.raises(ValueError, match="her_ratio"):
+        EnergyPrioritizedSampler(reward_fn, her_ratio=1.2)
+    with pytest.raises(ValueError, match="Unknown HER strategy"):
+        HERPrioritizedSampler(reward_fn, "later", max_capacity=4)
+    with pytest.raises(ValueError, match="alpha"):
+        EnergyPrioritizedSampler(reward_fn, alpha=-1)
+    with pytest.raises(TypeError, match="reward_fn"):
+        EnergyPrioritizedSampler("fetch")
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    with pytest.raises(RuntimeError, match="empty replay buffer"):
+        rb.sample(4)
+    frames = make_frames(EPISODES)
+    with pytest.raises(KeyError, match="TrajectoryEnergy"):
+        rb.extend(frames.exclude(("next", "trajectory_energy")))
+    with pytest.raises(RuntimeError, match="no complete trajectory"):
+        rb.sample(4)  # the rows that failed are never sampled
+    for bad in (-1.0, float("nan"), float("inf")):
+        rb = _rb(EnergyPrioritizedSampler(reward_fn))
+        with pytest.raises(ValueError, match="finite and >= 0"):
+            rb.extend(make_frames([[3]], energy=lambda i, bad=bad: bad))
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    rb.extend(frames.exclude(("next", "achieved_goal")))
+    with pytest.raises(KeyError, match="achieved_goal"):
+        rb.sample(4)
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    rb.extend(frames.set("desired_goal", torch.zeros(frames.numel(), 2)))
+    with pytest.raises(ValueError, match="goal shapes disagree"):
+        rb.sample(4)
+
+
+def test_storage_errors(make_frames, reward_fn):
+    frames = make_frames(EPISODES)
+    rb = ReplayBuffer(storage=ListStorage(100), sampler=EnergyPrioritizedSampler(reward_fn))
+    with pytest.raises(TypeError, match="TensorStorage"):
+        rb.extend(frames)
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    with pytest.raises(ValueError, match="flat storage"):
+        rb.extend(frames[:12].reshape(3, 4))
+    rb = _rb(EnergyPrioritizedSampler(reward_fn), storage=lambda n: LazyTensorStorage(n, ndim=2))
+    with pytest.raises(ValueError, match="flat storage"):
+        rb.extend(frames[:12].reshape(3, 4))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("arm", ["ebp", "per"])
+def test_cuda_storage(make_frames, reward_fn, arm):
+    capacity = 64
+    sampler = _arms(reward_fn, capacity)[arm]()
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity, device="cuda"), sampler=sampler)
+    rb.set_rng(torch.Generator().manual_seed(0))
+    frames = make_frames(EPISODES)
+    for start in range(0, frames.numel(), 9):
+        rb.extend(frames[start : start + 9])
+    batch = rb.sample(128)
+    assert batch.device.type == "cuda" and batch["index"].device.type == "cuda"
+    _check_batch(rb, batch.cpu())
