@@ -9,8 +9,13 @@ and the relabel (:mod:`torchrl_ebp.her`); they differ only in how a transition i
 
 **How they plug into a buffer.** The samplers need no buffer subclass. TorchRL's writers
 call ``ReplayBuffer.mark_update(index)`` after every write, which forwards
-``sampler.mark_update(index, storage=storage)``: the new rows are read there (a few keys at
-the written slots only) and the bookkeeping is updated eagerly. ``sample(storage, B)``
+``sampler.mark_update(index, storage=storage)`` (TorchRL's ``StreamingSliceSampler`` observes
+writes the same way): the new rows are read there (the done flag, trajectory id and energy
+at the written slots only) and the bookkeeping is updated eagerly. Deferring it to the next
+``sample`` would be cheaper for many small writes, but writes that lap the ring between two
+samples would then leave only their last content to read, and the trajectories they cut
+could no longer be told apart. The draw tables are rebuilt lazily, on the first sample after
+a write (``O(#trajectories)``). ``sample(storage, B)``
 draws the slots and the goal source steps, gathers the ``B`` candidate goals and stashes
 them in a thread-local (prefetching runs ``_sample`` in worker threads). Both
 ``ReplayBuffer._sample`` and ``TensorDictReplayBuffer._sample`` then call
@@ -222,9 +227,7 @@ class _Hindsight:
 
     def _build_tables(self) -> _Tables:
         index = self._index
-        drawable = index.valid & (index.length > 0)
-        if not self.include_incomplete:
-            drawable &= ~index.open
+        drawable = index.drawable(self.include_incomplete)
         lengths = torch.where(drawable, index.length, 0)
         steps_cdf = lengths.cumsum(0) if self.strategy == "random" else None
         steps_total = int(lengths.sum())

@@ -48,8 +48,9 @@ class TrajectoryIndex:
     rest of its trajectory, so that tail is never taken for a new trajectory; its row is
     recycled once it closes.
 
-    Writes (:meth:`write`) cost ``O(n log n)`` for ``n`` rows plus ``O(K)`` vector work
-    (finding the open and free rows); nothing of size ``N`` is touched.
+    A write (:meth:`write`) of ``n`` rows costs ``O(n log n)``, plus ``O(K)`` vector work
+    (finding the open and free rows), plus the steps of the records it kills (each record
+    dies once, so ``O(n)`` amortised); nothing of size ``N`` is touched.
 
     Args:
         capacity (int): number of storage slots ``N``.
@@ -86,10 +87,14 @@ class TrajectoryIndex:
         self.key = torch.zeros(K, dtype=torch.long, device=d)
 
     # ---- queries ----------------------------------------------------------------------------
+    def drawable(self, include_incomplete: bool = False) -> torch.Tensor:
+        """``[K]`` bool: the rows that may be drawn (sampleable, or intact and open too)."""
+        mask = self.valid & (self.length > 0)
+        return mask if include_incomplete else mask & ~self.open
+
     def sampleable(self, include_incomplete: bool = False) -> torch.Tensor:
         """``[M]`` long rows of the records that may be drawn, in row order."""
-        mask = self.valid if include_incomplete else self.valid & ~self.open
-        return (mask & (self.length > 0)).nonzero().squeeze(-1)
+        return self.drawable(include_incomplete).nonzero().squeeze(-1)
 
     def slots_of(self, rows: torch.Tensor) -> torch.Tensor:
         """``[sum(length[rows])]`` long, the slots of ``rows`` (``[m]``), row by row."""
@@ -106,13 +111,14 @@ class TrajectoryIndex:
     # ---- writes -----------------------------------------------------------------------------
     def invalidate(self, slots: torch.Tensor) -> torch.Tensor:
         """Marks ``slots`` ``[n]`` overwritten; returns the slots that left the sampleable set."""
-        record = self.slot_record[slots]
-        owners = record[record >= 0].unique()
+        owners = self.slot_record[slots].unique()  # sorted: a -1 comes first
         self.slot_record[slots] = -1
-        removed = self.slots_of(owners[self.valid[owners] & ~self.open[owners]])
+        if owners.numel() and owners[0] < 0:
+            owners = owners[1:]
+        dead = owners[~self.open[owners]]
+        was_sampleable = self.valid[dead]
         self.valid[owners] = False
-        self._release(owners[~self.open[owners]])
-        return removed
+        return self._release(dead, was_sampleable)
 
     def abandon(self, slots: torch.Tensor) -> torch.Tensor:
         """Invalidates ``slots`` whose new content could not be read, and every open record.
@@ -182,7 +188,6 @@ class TrajectoryIndex:
             self.length[rows] = 0
             self.open[rows] = True
             self.valid[rows] = True
-            self.energy[rows] = 0
         if lost_prefix:
             self.valid[record[0]] = False
 
@@ -228,12 +233,21 @@ class TrajectoryIndex:
             free = (~(self.open | self.valid)).nonzero().squeeze(-1)
         return free[:m]
 
-    def _release(self, rows: torch.Tensor) -> None:
-        """Detaches the slots still owned by dead ``rows`` so the rows can be recycled."""
-        slots = self.slots_of(rows)
-        owner = rows.repeat_interleave(self.length[rows])
-        slots = slots[self.slot_record[slots] == owner]
-        self.slot_record[slots] = -1
+    def _release(self, rows: torch.Tensor, pick: torch.Tensor | None = None) -> torch.Tensor:
+        """Detaches the slots still owned by dead ``rows`` ``[d]`` so the rows can be recycled.
+
+        Returns the slots of the rows where ``pick`` ``[d]`` bool is set (none by default).
+        """
+        if not rows.numel():
+            return rows
+        table = self.record_slots[rows]  # [d, L]
+        written = torch.arange(table.shape[1], device=self.device) < self.length[rows].unsqueeze(-1)
+        slots = table[written]
+        owner = rows.unsqueeze(-1).expand_as(table)[written]
+        self.slot_record[slots[self.slot_record[slots] == owner]] = -1
+        if pick is None:
+            return rows[:0]
+        return slots[pick.unsqueeze(-1).expand_as(table)[written]]
 
     def _grow_records(self, K: int) -> None:
         extra = K - self.length.numel()
