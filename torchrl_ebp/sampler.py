@@ -377,10 +377,10 @@ class EnergyPrioritizedSampler(_Hindsight, Sampler):
 
     Draws a trajectory ``i`` with ``P(i) = p_i / Σ_j p_j`` over the complete, intact
     trajectories of the buffer, ``p_i = (E_i + eps)^α`` (or ``(1/rank(E_i + eps))^α`` with
-    ``rank_based``, rank 1 for the highest energy, ties by record row), then a step uniformly within
-    it, then relabels its goal (module :mod:`torchrl_ebp.her`). With every sampleable energy
-    zero it draws uniformly and warns once. ``prioritize=False`` is uniform HER (uniform
-    trajectory, uniform step) through the same code path.
+    ``rank_based``: rank 1 for the highest energy, ties by record row), then a step uniformly
+    within it, then relabels its goal (module :mod:`torchrl_ebp.her`). With every sampleable
+    energy zero it draws uniformly and warns once. ``prioritize=False`` is uniform HER
+    (uniform trajectory, uniform step) through the same code path.
 
     ``E_i`` is ``energy_key`` at the trajectory's last step, read once when that step is
     written; the learner never changes it. A trajectory is sampleable from its last step
@@ -392,8 +392,8 @@ class EnergyPrioritizedSampler(_Hindsight, Sampler):
     Otherwise by ``done_key`` alone: the frames of every write are then **one env's stream in
     time order**, and a trajectory still open at the end of a write continues in the next.
     An extend larger than the capacity keeps its last ``N`` rows (what the writer leaves in
-    storage); with done flags its first, truncated trajectory is dropped, with trajectory
-    ids it raises (the truncated trajectories cannot be identified).
+    storage); with done flags its first trajectory is dropped (its start cannot be seen),
+    with trajectory ids it raises (the cut trajectories cannot be identified).
 
     Each sampled batch gets (before the buffer's transform, see the module doc):
     ``desired_goal`` and ``("next", "desired_goal")`` (the hindsight goal in relabeled rows),
