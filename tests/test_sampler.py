@@ -224,6 +224,18 @@ def test_buffer_handling(make_frames, reward_fn, capacity, episodes, chunks, key
         _check_batch(rb, batch)
 
 
+@pytest.mark.parametrize("keyed", [True, False])
+def test_add_one_step_at_a_time(make_frames, reward_fn, keyed):
+    frames = make_frames(EPISODES[:1] if not keyed else EPISODES)
+    if not keyed:
+        frames = frames.exclude(("collector", "traj_ids"))
+    rb = _rb(EnergyPrioritizedSampler(reward_fn), capacity=13)
+    for frame in frames.unbind(0):
+        rb.add(frame)
+        if rb._sampler._sampleable_count(rb.storage, 1):
+            _check_batch(rb, rb.sample(32))
+
+
 def test_oversized_extend_with_ids_raises(make_frames, reward_fn):
     rb = _rb(EnergyPrioritizedSampler(reward_fn), capacity=10)
     rb.extend(make_frames([[4, 4]]))
