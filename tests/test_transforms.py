@@ -1,6 +1,7 @@
 """TrajectoryEnergy: stream == batch == functional on real rollouts, specs, resets, bad input."""
 
 import itertools
+import math
 from functools import partial
 
 import gymnasium as gym
@@ -51,11 +52,15 @@ def rollout(request):
     """(env_id, tolerance, rollout) of 2.5 episodes, float32 (DoubleToFloat) or float64."""
     env_id, double = request.param
     env = make_env(env_id, double=double)
+    torch.manual_seed(0)  # the random actions
     T = env.base_env._env.spec.max_episode_steps
     td = env.rollout(2 * T + T // 2, break_when_any_done=False)
-    # E(t+1) - E(t) cancels motion energies of up to ~1e3 (a tumbling block): one ulp of
-    # the largest of them is the rounding any two summation orders may differ by.
-    ulp = torch.finfo(td["achieved_goal"].dtype).eps * td["next", "motion_energy"].max().item()
+    # Rounding bound. Two summation orders (vectorised vs per-step) may differ by an ulp in
+    # an Euler angle (|angle| <= pi); through E_r = dphi^2 / (2 dt^2) that ulp moves a motion
+    # energy M by dphi * ulp / dt^2 = sqrt(2 M) * ulp / dt, and e_t holds two such terms.
+    eps = torch.finfo(td["achieved_goal"].dtype).eps
+    motion = td["next", "motion_energy"].max().item()
+    ulp = 2 * (2 * motion) ** 0.5 * math.pi * eps / energy_preset(env_id)["dt"] + eps * motion
     return env_id, {"rtol": 1e-5 if not double else 1e-12, "atol": max(ulp, 1e-12)}, td
 
 
