@@ -341,6 +341,12 @@ class _Hindsight:
             relabeled_key=self.relabeled_key,
         )
 
+    @property
+    def trajectory_index(self) -> TrajectoryIndex | None:
+        """The slot ↔ trajectory bookkeeping (read-only use, e.g. :mod:`torchrl_ebp.analysis`);
+        ``None`` before the first write."""
+        return self._index
+
     # ---- checkpointing ----------------------------------------------------------------------
     def _hindsight_state(self) -> dict[str, Any]:
         return {
