@@ -62,7 +62,8 @@ def _env_reward(unwrapped, achieved: np.ndarray, goal: np.ndarray) -> np.ndarray
     which is how ``env.step`` calls it.
     """
     if getattr(unwrapped, "ignore_z_target_rotation", False):
-        return np.array([unwrapped.compute_reward(x, y, None) for x, y in zip(achieved, goal)])
+        pairs = zip(achieved, goal, strict=True)
+        return np.array([unwrapped.compute_reward(x, y, None) for x, y in pairs])
     return unwrapped.compute_reward(achieved, goal, None)
 
 
@@ -96,7 +97,7 @@ def test_vectorised_over_leading_dims(rollout):
     nested = reward_fn(achieved.view(2, 3, m // 6, -1), goal.view(2, 3, m // 6, -1))
     assert nested.shape == (2, 3, m // 6)
     torch.testing.assert_close(nested.reshape(-1), flat, rtol=0, atol=0)
-    single = torch.stack([reward_fn(x, y) for x, y in zip(achieved[:20], goal[:20])])
+    single = torch.stack([reward_fn(x, y) for x, y in zip(achieved[:20], goal[:20], strict=True)])
     torch.testing.assert_close(single, flat[:20], rtol=0, atol=0)
 
 

@@ -18,7 +18,7 @@ import math
 from collections.abc import Callable
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.utils import unravel_key
 
 from torchrl_ebp.rewards import fetch_reward, hand_reward
@@ -152,10 +152,14 @@ def relabel(
             f"HER relabel: goal shapes disagree: {next_ag_key!r} {tuple(achieved.shape)}, "
             f"{desired_goal_key!r} {tuple(desired.shape)}, candidate goals {tuple(goal.shape)}."
         )
-    take = mask.to(desired.device).reshape(B, *(1,) * (desired.ndim - 1))
+    mask = mask.to(desired.device)
+    take = mask.view(B, *(1,) * (desired.ndim - 1))
     goal = goal.to(desired.device, desired.dtype)
     new_goal = torch.where(take, goal, desired)
-    new_next_goal = torch.where(take, goal, batch.get(next_goal_key, desired))
+    next_desired = batch.get(next_goal_key, None)
+    new_next_goal = (
+        new_goal if next_desired is None else torch.where(take, goal, next_desired)
+    )
     reward = reward_fn(achieved, new_next_goal)
     if reward.numel() != B:
         raise ValueError(
@@ -169,10 +173,23 @@ def relabel(
     locked = batch.is_locked
     if locked:
         batch.unlock_()
-    batch.set(desired_goal_key, new_goal)
-    batch.set(next_goal_key, new_next_goal)
-    batch.set(reward_key, reward)
-    batch.set(relabeled_key, mask.to(desired.device))
+    # A flat [B] TensorDict (what the buffers gather) and values of shape [B, ...] on the batch's
+    # device (the goals were read from it): set()'s shape and device checks can be skipped.
+    fast = type(batch) is TensorDict and batch.batch_dims == 1 and (
+        batch.device is None or batch.device == desired.device == achieved.device
+    )
+    for key, value in (
+        (desired_goal_key, new_goal),
+        (next_goal_key, new_next_goal),
+        (reward_key, reward),
+        (relabeled_key, mask),
+    ):
+        if not fast:
+            batch.set(key, value)
+        elif isinstance(key, str):
+            batch._set_str(key, value, inplace=False, validated=True)
+        else:
+            batch._set_tuple(key, value, inplace=False, validated=True)
     if locked:
         batch.lock_()
     return batch

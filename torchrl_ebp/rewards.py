@@ -55,7 +55,10 @@ HAND_TASKS: dict[str, dict[str, Any]] = {
     "HandManipulateBlockFull": {"target_position": "random", "target_rotation": "xyz"},
     "HandManipulateBlockRotateZ": {"target_position": "ignore", "target_rotation": "z"},
     "HandManipulateBlockRotateXYZ": {"target_position": "ignore", "target_rotation": "xyz"},
-    "HandManipulateBlockRotateParallel": {"target_position": "ignore", "target_rotation": "parallel"},
+    "HandManipulateBlockRotateParallel": {
+        "target_position": "ignore",
+        "target_rotation": "parallel",
+    },
     "HandManipulateEgg": {"target_position": "random", "target_rotation": "xyz"},
     "HandManipulateEggFull": {"target_position": "random", "target_rotation": "xyz"},
     "HandManipulateEggRotate": {"target_position": "ignore", "target_rotation": "xyz"},
@@ -70,7 +73,23 @@ _FETCH_DISTANCE_THRESHOLD = 0.05  # every Fetch task class passes 0.05
 def _check_goals(
     achieved_goal: torch.Tensor, desired_goal: torch.Tensor, *, goal_dim: int | None, min_dim: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Validates two goal tensors of equal shape ``[..., D]`` and casts them to one float dtype."""
+    """Validates two goal tensors of equal shape ``[..., D]`` and casts them to one float dtype.
+
+    Fast path (what the samplers pass every batch): two tensors of one floating dtype, device
+    and shape; only the shape checks run then, no tensor op.
+    """
+    if (
+        type(achieved_goal) is torch.Tensor
+        and type(desired_goal) is torch.Tensor
+        and achieved_goal.dtype is desired_goal.dtype
+        and achieved_goal.dtype.is_floating_point
+        and achieved_goal.shape == desired_goal.shape
+        and achieved_goal.ndim
+        and achieved_goal.shape[-1] >= min_dim
+        and (goal_dim is None or achieved_goal.shape[-1] == goal_dim)
+        and achieved_goal.device == desired_goal.device
+    ):
+        return achieved_goal, desired_goal
     achieved_goal = torch.as_tensor(achieved_goal)
     desired_goal = torch.as_tensor(desired_goal, device=achieved_goal.device)
     for name, goal in (("achieved_goal", achieved_goal), ("desired_goal", desired_goal)):
@@ -106,7 +125,9 @@ def fetch_reward(
     Returns:
         ``[...]`` rewards in {-1, 0}, in the goals' dtype.
     """
-    achieved_goal, desired_goal = _check_goals(achieved_goal, desired_goal, goal_dim=None, min_dim=3)
+    achieved_goal, desired_goal = _check_goals(
+        achieved_goal, desired_goal, goal_dim=None, min_dim=3
+    )
     distance = torch.linalg.vector_norm(achieved_goal - desired_goal, dim=-1)
     return -(distance > distance_threshold).to(achieved_goal.dtype)
 
@@ -203,7 +224,9 @@ class HandReward:
         ``q_a ⊗ conj(q_b)``, as in gymnasium-robotics: no ``|w|``, so it lies in [0, 2π] and a
         quaternion and its negation are not treated as the same rotation.
         """
-        achieved_goal, desired_goal = _check_goals(achieved_goal, desired_goal, goal_dim=7, min_dim=7)
+        achieved_goal, desired_goal = _check_goals(
+            achieved_goal, desired_goal, goal_dim=7, min_dim=7
+        )
         d_pos = torch.zeros_like(achieved_goal[..., 0])
         d_rot = torch.zeros_like(achieved_goal[..., 0])
         if self.target_position != "ignore":

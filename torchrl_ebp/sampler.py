@@ -296,27 +296,46 @@ class _Hindsight:
         length: torch.Tensor,
         u_goal: torch.Tensor,
         u_coin: torch.Tensor,
-    ) -> None:
+        *,
+        with_slots: bool = False,
+    ) -> torch.Tensor | None:
         """Picks the goal source of each sample and stashes ``(goal [B, *G], mask [B])``.
 
         ``row``, ``step``, ``length``: ``[B]`` long, the sampled record rows, steps and lengths;
         ``u_goal``, ``u_coin``: ``[B]`` uniforms for the goal source and the relabel coin.
+        With ``with_slots``, the storage slots of the sampled steps are looked up in the same
+        gather as the goal sources' and returned (``[B]`` long); otherwise ``None``.
         """
         index = self._index
+        width = index.record_slots.shape[1]
+        position = torch.mul(row, width)  # flat position of each row's step 0 in record_slots
         if self.strategy == "random":
             # a uniform step among all drawable steps: the u-th of the cumulative table
-            u = uniform_int(torch.full_like(row, tables.steps_total), u_goal)
-            row = torch.searchsorted(tables.steps_cdf, u, right=True)
-            step = u - tables.steps_cdf[row] + index.length[row]
+            u = uniform_int(tables.steps_total, u_goal)
+            goal_row = torch.searchsorted(tables.steps_cdf, u, right=True)
+            # u - (steps before goal_row) = u - steps_cdf[goal_row] + length[goal_row]
+            goal_position = (
+                torch.mul(goal_row, width)
+                .add_(u)
+                .sub_(tables.steps_cdf.index_select(0, goal_row))
+                .add_(index.length.index_select(0, goal_row))
+            )
         else:
-            step = goal_steps(step, length, self.strategy, u_goal)
+            goal_position = goal_steps(step, length, self.strategy, u_goal).add_(position)
+        flat = index.record_slots.view(-1)
+        if with_slots:
+            both = flat.index_select(0, torch.cat((position.add_(step), goal_position)))
+            slots, goal_slots = both.split(row.numel())
+        else:
+            slots, goal_slots = None, flat.index_select(0, goal_position)
         achieved = _column(
             table,
             self._next_achieved_goal_key,
             "the storage must hold the goal env's achieved goals",
         )
-        slots = index.record_slots.view(-1)[torch.add(step, row, alpha=index.record_slots.shape[1])]
-        self._local.pending = (achieved[slots], u_coin < self.her_ratio)
+        goal = achieved.index_select(0, goal_slots.to(achieved.device))
+        self._local.pending = (goal, u_coin < self.her_ratio)
+        return slots
 
     def _set_sample_names(self, data):
         pending = getattr(self._local, "pending", None)
@@ -514,16 +533,18 @@ class EnergyPrioritizedSampler(_Hindsight, Sampler):
                 RuntimeWarning,
                 stacklevel=2,
             )
-        index = self._index
+        # one op per step, each over [B] (or [4, B]) only; no host sync
         u_row, u_step, u_goal, u_coin = self._draws(batch_size, 2).unbind(0)
         row = torch.searchsorted(tables.cdf, u_row, right=True)
-        length = index.length[row]
+        length = self._index.length.index_select(0, row)
         step = uniform_int(length, u_step)
-        self._stash_relabel(table, tables, row, step, length, u_goal, u_coin)
-        info = {} if tables.weight is None else {"priority_weight": tables.weight[row]}
-        return index.record_slots.view(-1)[
-            torch.add(step, row, alpha=index.record_slots.shape[1])
-        ], info
+        slots = self._stash_relabel(
+            table, tables, row, step, length, u_goal, u_coin, with_slots=True
+        )
+        info = {}
+        if tables.weight is not None:
+            info["priority_weight"] = tables.weight.index_select(0, row)
+        return slots, info
 
     def _empty(self) -> None:
         self._empty_hindsight()
@@ -660,8 +681,9 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
         slot, priority = self._scan(u_slot.to(device) * p_sum, p_sum, n)
         weight = (priority / p_min).pow(-self._beta)
         slot = slot.to(index.device)
-        row, step = index.slot_record[slot], index.slot_step[slot]
-        self._stash_relabel(table, tables, row, step, index.length[row], u_goal, u_coin)
+        row, step = index.slot_record.index_select(0, slot), index.slot_step.index_select(0, slot)
+        length = index.length.index_select(0, row)
+        self._stash_relabel(table, tables, row, step, length, u_goal, u_coin)
         return slot, {"priority_weight": weight}
 
     def _scan(self, mass: torch.Tensor, p_sum: float, n: int) -> tuple[torch.Tensor, torch.Tensor]:
