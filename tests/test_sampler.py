@@ -236,6 +236,85 @@ def test_add_one_step_at_a_time(make_frames, reward_fn, keyed):
             _check_batch(rb, rb.sample(32))
 
 
+def _sampleable(sampler):
+    """The sampleable trajectories as ``{(slots...): energy}`` (row numbering left out)."""
+    sampler._flush()
+    index = sampler._index
+    return {
+        tuple(index.record_slots[r, : index.length[r]].tolist()): index.energy[r].item()
+        for r in index.sampleable().tolist()
+    }
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    capacity=st.integers(4, 40),
+    episodes=st.lists(
+        st.lists(st.integers(1, 9), min_size=1, max_size=10), min_size=1, max_size=3
+    ),
+    chunks=st.lists(st.integers(1, 50), min_size=1, max_size=10),
+    sample_every=st.integers(1, 6),
+    keyed=st.booleans(),
+    arm=st.sampled_from(["ebp", "per"]),
+)
+def test_writes_queued_between_samples(
+    make_frames, reward_fn, capacity, episodes, chunks, sample_every, keyed, arm
+):
+    """Many writes between two samples, lapping the ring: the queued bookkeeping ends where
+    recording every write at once ends (same trajectories, energies and PER priorities), and no
+    overwritten, foreign or incomplete trajectory is returned."""
+    if not keyed:
+        episodes = episodes[:1]
+    frames = make_frames(episodes)
+    if not keyed:
+        frames = frames.exclude(("collector", "traj_ids"))
+    make = {
+        "ebp": lambda: EnergyPrioritizedSampler(reward_fn),
+        "per": lambda: HERPrioritizedSampler(reward_fn, max_capacity=capacity),
+    }[arm]
+    queued, eager = make(), make()
+    rb, reference = _rb(queued, capacity), _rb(eager, capacity)
+    position = 0
+    for i, size in enumerate(chunks * 3):
+        if keyed:
+            size = min(size, capacity)
+        chunk = frames[position : position + size]
+        if not chunk.numel():
+            break
+        position += chunk.numel()
+        rb.extend(chunk)
+        reference.extend(chunk)
+        eager._flush()  # the reference records every write at once
+        if i % sample_every:
+            continue
+        assert _sampleable(queued) == _sampleable(eager)
+        if arm == "per":
+            every = torch.arange(capacity)
+            assert torch.equal(queued._sum_tree[every], eager._sum_tree[every])
+        if queued._sampleable_count(rb.storage, 1):
+            _check_batch(rb, rb.sample(64))
+
+
+def test_queued_writes_survive_a_failed_write(make_frames, reward_fn):
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    rb.extend(make_frames([[3, 4]]))
+    rb.extend(make_frames([[2]], first_id=2))
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        rb.extend(make_frames([[3]], first_id=3, energy=lambda i: float("nan")))
+    assert set(_traj(rb.sample(500)).tolist()) == {0, 1, 2}
+
+
+def test_oversized_extend_after_queued_writes(make_frames, reward_fn):
+    rb = _rb(EnergyPrioritizedSampler(reward_fn), capacity=12)
+    rb.extend(make_frames([[3]], first_id=10).exclude(("collector", "traj_ids")))
+    rb.extend(make_frames([[3, 5, 4, 6]]).exclude(("collector", "traj_ids")))  # 18 frames
+    batch = rb.sample(2000)
+    assert set(_traj(batch).tolist()) == {2, 3}
+    _check_batch(rb, batch)
+
+
 def test_oversized_extend_with_ids_raises(make_frames, reward_fn):
     rb = _rb(EnergyPrioritizedSampler(reward_fn), capacity=10)
     rb.extend(make_frames([[4, 4]]))

@@ -32,6 +32,7 @@ The batch is a copy: stored data stays raw (goal normalisation belongs to the ne
 
 from __future__ import annotations
 
+import math
 import threading
 import warnings
 from pathlib import Path
@@ -100,15 +101,26 @@ def _column(table: TensorDictBase, key: NestedKey, hint: str) -> torch.Tensor:
     return column
 
 
-def _rows(table: TensorDictBase, key: NestedKey, slots: torch.Tensor, hint: str) -> torch.Tensor:
-    """``[n]``: the per-step scalar ``key`` (stored ``[N]`` or ``[N, 1]``) at ``slots``."""
+def _per_step(table: TensorDictBase, key: NestedKey, hint: str) -> torch.Tensor:
+    """The ``[N]`` or ``[N, 1]`` column of a per-step scalar ``key``."""
     column = _column(table, key, hint)
-    if column[:1].numel() != 1:
+    if math.prod(column.shape[1:]) != 1:
         raise ValueError(
             f"{key!r} must hold one value per step (shape [N] or [N, 1]); got per-step shape "
             f"{tuple(column.shape[1:])}. The storage must be flat, one env step per slot."
         )
-    return column[slots.to(column.device)].reshape(-1).to(slots.device)
+    return column
+
+
+def _check_energy(energy: torch.Tensor, slots: torch.Tensor, key: NestedKey) -> None:
+    bad = ~torch.isfinite(energy) | (energy < 0)
+    if bad.any():
+        where = bad.nonzero()[0, 0]
+        raise ValueError(
+            f"{key!r} must be finite and >= 0 (E_traj is a sum of clipped energy increases); "
+            f"got {energy[where].item()} at storage slot {slots[where].item()}. Compute it "
+            "with torchrl_ebp.TrajectoryEnergy."
+        )
 
 
 class _Hindsight:
@@ -150,20 +162,23 @@ class _Hindsight:
         self._next_achieved_goal_key = _next(self.achieved_goal_key)
         self._index: TrajectoryIndex | None = None
         self._tables: _Tables | None = None
+        self._reset_pending()
         self._warned_uniform = False
         self._local = threading.local()
 
     # ---- writes -----------------------------------------------------------------------------
     def mark_update(self, index, *, storage: Storage | None = None) -> None:
-        """Called by the buffer after every write, with the written slots and the storage."""
+        """Called by the buffer after every write, with the written slots and the storage.
+
+        The write is checked here (storage, keys, shapes, energies: the errors are raised by
+        the write that brings the bad data) and queued; :meth:`_flush` records the queued
+        writes in the trajectory index, in one batch, before anything reads it.
+        """
         if storage is None:
             raise RuntimeError(
                 f"{type(self).__name__}.mark_update needs the storage; the replay buffer passes "
                 "it on every write, so write through rb.extend / rb.add."
             )
-        self._apply(self._ingest(index, storage))
-
-    def _ingest(self, index, storage: Storage) -> WriteResult:
         table = _storage_table(storage)
         if isinstance(index, tuple):
             raise ValueError(
@@ -174,16 +189,96 @@ class _Hindsight:
             device = _column(table, self.done_key, "frames need TorchRL's done flag").device
             self._index = TrajectoryIndex(storage.max_size, device)
         traj_index = self._index
-        # TorchRL's writer wraps an oversized extend onto itself: only the last N rows land.
-        written = slots.numel()
-        lost_prefix = written > traj_index.capacity
-        if lost_prefix:
-            slots = slots[-traj_index.capacity :]
-        slots = slots.to(traj_index.device)
         if traj_index.keyed is None:
             traj_index.keyed = self.traj_key in table.keys(include_nested=True, leaves_only=True)
+        self._tables = None
+        if slots.numel() > traj_index.capacity:
+            # the writer wrapped this write onto itself: recorded at once, on its own
+            self._flush()
+            self._apply(self._ingest_oversized(slots, table))
+            return
+        slots = slots.to(traj_index.device)
         try:
-            if traj_index.keyed and lost_prefix:
+            rows = self._read_rows(table, slots)
+        except Exception:
+            self._flush()
+            self._apply(WriteResult(slots[:0], traj_index.abandon(slots)))
+            raise
+        if not slots.numel():
+            return
+        mask = self._pending_mask
+        if mask is None:
+            mask = self._pending_mask = torch.zeros(
+                traj_index.capacity, dtype=torch.bool, device=traj_index.device
+            )
+        elif self._pending and bool(mask.index_select(0, slots).any()):  # a host sync
+            # this write overwrites queued slots: record the queue first (queued writes must
+            # be disjoint to be recorded as one)
+            self._flush()
+        mask.index_fill_(0, slots, True)
+        self._pending.append((slots, *rows))
+
+    def _flush(self) -> None:
+        """Records the queued writes in the trajectory index (one :meth:`TrajectoryIndex.write`).
+
+        Each queued write holds the rows read when it was written. The queued writes are
+        pairwise disjoint (a write that touches a queued slot flushes the queue first), so
+        their concatenation, in write order, is recorded exactly as the writes one after the
+        other would be.
+        """
+        pending = self._pending
+        if not pending:
+            return
+        self._pending = []
+        if len(pending) == 1:
+            slots, done, key, energy = pending[0]
+        else:
+            slots, done, key, energy = (
+                None if parts[0] is None else torch.cat(parts)
+                for parts in zip(*pending, strict=True)
+            )
+        self._pending_mask.index_fill_(0, slots, False)
+        self._apply(self._write(slots, done, key, energy))
+
+    def _read_rows(self, table: TensorDictBase, slots: torch.Tensor):
+        """``(done, key, energy)`` of the rows written at ``slots`` ``[n]``, as stored (``key``,
+        ``energy`` ``None`` when not used). Raises for rows the sampler cannot record.
+
+        One gather per column; the energy check is one reduction and one host sync.
+        """
+        device = slots.device
+        done = _per_step(table, self.done_key, "frames need TorchRL's done flag")
+        done = done.index_select(0, slots.to(done.device)).to(device)
+        key = None
+        if self._index.keyed:
+            key = _per_step(table, self.traj_key, "trajectory ids")
+            key = key.index_select(0, slots.to(key.device)).to(device)
+        energy = None
+        if self._needs_energy:
+            energy = _per_step(table, self.energy_key, _ENERGY_HINT)
+            energy = energy.index_select(0, slots.to(energy.device)).to(device)
+            if slots.numel():
+                low, high = torch.aminmax(energy)  # NaN propagates to both
+                if not (float(low) >= 0 and float(high) < math.inf):
+                    _check_energy(energy.reshape(-1).double(), slots, self.energy_key)
+        return done, key, energy
+
+    def _write(self, slots, done, key, energy, lost_prefix: bool = False) -> WriteResult:
+        return self._index.write(
+            slots,
+            done.reshape(-1).bool(),
+            None if key is None else key.reshape(-1).long(),
+            None if energy is None else energy.reshape(-1).double(),
+            lost_prefix=lost_prefix,
+        )
+
+    def _ingest_oversized(self, slots: torch.Tensor, table: TensorDictBase) -> WriteResult:
+        """Records a write of more rows than the capacity: only its last ``N`` rows landed."""
+        traj_index = self._index
+        written = slots.numel()
+        slots = slots[-traj_index.capacity :].to(traj_index.device)
+        try:
+            if traj_index.keyed:
                 raise ValueError(
                     f"An extend of {written} frames overflowed the storage (capacity "
                     f"{traj_index.capacity}): the writer overwrote its first "
@@ -192,26 +287,17 @@ class _Hindsight:
                     "trajectories began there. Use a storage larger than one extend (e.g. than "
                     "the collector's frames_per_batch) or extend in smaller chunks."
                 )
-            done = _rows(table, self.done_key, slots, "frames need TorchRL's done flag").bool()
-            key = None
-            if traj_index.keyed:
-                key = _rows(table, self.traj_key, slots, "trajectory ids").long()
-            energy = None
-            if self._needs_energy:
-                energy = _rows(table, self.energy_key, slots, _ENERGY_HINT).double()
-                bad = ~torch.isfinite(energy) | (energy < 0)
-                if bad.any():
-                    where = bad.nonzero()[0, 0]
-                    raise ValueError(
-                        f"{self.energy_key!r} must be finite and >= 0 (E_traj is a sum of clipped "
-                        f"energy increases); got {energy[where].item()} at storage slot "
-                        f"{slots[where].item()}. Compute it with torchrl_ebp.TrajectoryEnergy."
-                    )
+            rows = self._read_rows(table, slots)
         except Exception:
-            empty = torch.zeros(0, dtype=torch.long, device=traj_index.device)
-            self._apply(WriteResult(empty, traj_index.abandon(slots)))
+            self._apply(WriteResult(slots[:0], traj_index.abandon(slots)))
             raise
-        return traj_index.write(slots, done, key, energy, lost_prefix=lost_prefix)
+        return self._write(slots, *rows, lost_prefix=True)
+
+    def _reset_pending(self) -> None:
+        """Forgets the queued writes (the index they would go to is replaced)."""
+        # the queued writes, in order: (slots [n], done, key, energy as read at the write)
+        self._pending: list[tuple[torch.Tensor, ...]] = []
+        self._pending_mask: torch.Tensor | None = None  # [N] bool, the queued slots
 
     def _apply(self, result: WriteResult) -> None:
         self._tables = None
@@ -235,10 +321,12 @@ class _Hindsight:
         if priority is None or not steps_total:
             return _Tables(steps_cdf, steps_total, None, None, False)
         cdf = priority.cumsum(0)
-        uniform = not cdf[-1] > 0
+        total = float(cdf[-1])
+        uniform = not total > 0
         if uniform:
             priority = drawable.double()
             cdf = priority.cumsum(0)
+            total = float(cdf[-1])
         weight = None
         beta = self._weight_exponent()
         if beta is not None:
@@ -247,7 +335,7 @@ class _Hindsight:
             p_min = torch.where(positive, priority, torch.inf).min()
             weight = torch.where(positive, (priority / p_min).pow(-beta), 0.0).float()
         # cdf[-1] / cdf[-1] == 1 exactly and u < 1, so searchsorted needs no clamp
-        return _Tables(steps_cdf, steps_total, cdf / cdf[-1], weight, uniform)
+        return _Tables(steps_cdf, steps_total, cdf.div_(total), weight, uniform)
 
     def _sampleable_tables(self) -> _Tables:
         if self._tables is None:
@@ -257,6 +345,7 @@ class _Hindsight:
     def _sampleable_count(self, storage: Storage, batch_size: int) -> int:
         if self._index is None:
             return 0
+        self._flush()
         return self._sampleable_tables().steps_total
 
     def _check_sampleable(self, storage: Storage) -> tuple[TensorDictBase, _Tables]:
@@ -271,6 +360,7 @@ class _Hindsight:
                 "of the buffer that holds this sampler (or restore its state with rb.loads)."
             )
         table = _storage_table(storage)
+        self._flush()
         tables = self._sampleable_tables()
         if not tables.steps_total:
             raise RuntimeError(
@@ -368,6 +458,7 @@ class _Hindsight:
 
     # ---- checkpointing ----------------------------------------------------------------------
     def _hindsight_state(self) -> dict[str, Any]:
+        self._flush()
         return {
             "index": None if self._index is None else self._index.state_dict(),
             "warned_uniform": self._warned_uniform,
@@ -376,6 +467,7 @@ class _Hindsight:
     def _load_hindsight_state(self, state: dict[str, Any]) -> None:
         index = state["index"]
         self._index = None
+        self._reset_pending()
         if index is not None:
             self._index = TrajectoryIndex(index["capacity"], index["slot_record"].device)
             self._index.load_state_dict(index)
@@ -385,11 +477,14 @@ class _Hindsight:
     def _empty_hindsight(self) -> None:
         self._index = None
         self._tables = None
+        self._reset_pending()
 
     def __getstate__(self):
+        self._flush()
         state = super().__getstate__()
         state.pop("_local", None)
         state["_tables"] = None
+        state["_pending_mask"] = None  # all False after the flush; rebuilt on the next write
         return state
 
     def __setstate__(self, state):
@@ -651,6 +746,7 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
         """Sets the priorities of the slots that still hold a complete, intact trajectory."""
         if self._index is None:
             return
+        self._flush()
         index = torch.as_tensor(index, dtype=torch.long).reshape(-1)
         keep = self._index.is_sampleable_slot(index.to(self._index.device)).to(index.device)
         priority = torch.as_tensor(priority)
@@ -713,6 +809,7 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
         self._empty_hindsight()
 
     def state_dict(self) -> dict[str, Any]:
+        self._flush()  # the trees take the queued writes first
         return {**PrioritizedSampler.state_dict(self), **self._hindsight_state()}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -722,6 +819,7 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
     def dumps(self, path) -> None:
         path = Path(path).absolute()
         path.mkdir(parents=True, exist_ok=True)
+        self._flush()
         every = torch.arange(self._max_capacity, device=self.device)
         state = {
             **self._hindsight_state(),

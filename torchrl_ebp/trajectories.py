@@ -89,8 +89,9 @@ class TrajectoryIndex:
     # ---- queries ----------------------------------------------------------------------------
     def drawable(self, include_incomplete: bool = False) -> torch.Tensor:
         """``[K]`` bool: the rows that may be drawn (sampleable, or intact and open too)."""
-        mask = self.valid & (self.length > 0)
-        return mask if include_incomplete else mask & ~self.open
+        if include_incomplete:
+            return self.valid & (self.length > 0)
+        return self.valid > self.open  # valid and closed (a closed record has a step)
 
     def sampleable(self, include_incomplete: bool = False) -> torch.Tensor:
         """``[M]`` long rows of the records that may be drawn, in row order."""
@@ -111,13 +112,15 @@ class TrajectoryIndex:
     # ---- writes -----------------------------------------------------------------------------
     def invalidate(self, slots: torch.Tensor) -> torch.Tensor:
         """Marks ``slots`` ``[n]`` overwritten; returns the slots that left the sampleable set."""
-        owners = self.slot_record[slots].unique()  # sorted: a -1 comes first
-        self.slot_record[slots] = -1
+        owners = self.slot_record.index_select(0, slots).unique()  # sorted: a -1 comes first
+        self.slot_record.index_fill_(0, slots, -1)
         if owners.numel() and owners[0] < 0:
             owners = owners[1:]
-        dead = owners[~self.open[owners]]
-        was_sampleable = self.valid[dead]
-        self.valid[owners] = False
+        if not owners.numel():
+            return owners
+        dead = owners[~self.open.index_select(0, owners)]
+        was_sampleable = self.valid.index_select(0, dead)
+        self.valid.index_fill_(0, owners, False)
         return self._release(dead, was_sampleable)
 
     def abandon(self, slots: torch.Tensor) -> torch.Tensor:
@@ -154,58 +157,70 @@ class TrajectoryIndex:
             :class:`WriteResult`.
         """
         n = slots.numel()
-        slots = slots.to(self.device)
+        d = self.device
+        slots = slots.to(d)
         removed = self.invalidate(slots)
         if n == 0:
-            return WriteResult(torch.zeros(0, dtype=torch.long, device=self.device), removed)
-        done = done.to(self.device)
+            return WriteResult(torch.zeros(0, dtype=torch.long, device=d), removed)
+        done = done.to(d)
+        # a segment: rows of one id up to and including a done
+        boundary = torch.empty(n, dtype=torch.bool, device=d)
+        boundary[0] = True
         if key is None:
             order = None
-            new_group = torch.zeros(n, dtype=torch.bool, device=self.device)
-            new_group[0] = True
-            key = torch.zeros(n, dtype=torch.long, device=self.device)
+            boundary[1:] = done[:-1]
         else:
             # group rows by trajectory id, keeping the written (time) order within a group
-            key, order = torch.sort(key.to(self.device), stable=True)
-            slots, done = slots[order], done[order]
-            new_group = torch.ones(n, dtype=torch.bool, device=self.device)
-            new_group[1:] = key[1:] != key[:-1]
-        # a segment: rows of one id up to and including a done
-        boundary = new_group.clone()
-        boundary[1:] |= done[:-1]
+            key, order = torch.sort(key.to(d), stable=True)
+            slots, done = slots.index_select(0, order), done.index_select(0, order)
+            torch.logical_or(key[1:] != key[:-1], done[:-1], out=boundary[1:])
         start = boundary.nonzero().squeeze(-1)  # [S]
-        seg_len = torch.diff(start, append=start.new_tensor([n]))
-        seg = boundary.cumsum(0) - 1  # [n]
+        seg_len = torch.diff(start, append=start.new_full((1,), n))
         last = start + seg_len - 1
-        seg_key = key[start]
+        if key is None:
+            seg_key = torch.zeros_like(start)
+            first = torch.zeros_like(boundary[: start.numel()])
+            first[0] = True  # only the stream's first segment may continue an open record
+        else:
+            seg_key = key.index_select(0, start)
+            first = torch.ones_like(boundary[: start.numel()])  # the first segment of its id
+            first[1:] = seg_key[1:] != seg_key[:-1]
 
-        record = self._continued_records(seg_key, new_group[start])
+        record = self._continued_records(seg_key, first)
         new = (record < 0).nonzero().squeeze(-1)
         if new.numel():
             rows = self._allocate(new.numel())
-            record[new] = rows
-            self.key[rows] = seg_key[new]
-            self.length[rows] = 0
-            self.open[rows] = True
-            self.valid[rows] = True
+            if new.numel() == record.numel():
+                record = rows
+            else:
+                record[new] = rows
+            self.key.index_copy_(0, rows, seg_key.index_select(0, new))
+            self.length.index_fill_(0, rows, 0)
+            self.open.index_fill_(0, rows, True)
+            self.valid.index_fill_(0, rows, True)
         if lost_prefix:
             self.valid[record[0]] = False
 
-        base = self.length[record]
-        self._ensure_length(int((base + seg_len).max()))
-        step = base[seg] + torch.arange(n, device=self.device) - start[seg]
-        row = record[seg]
-        self.record_slots[row, step] = slots
-        self.slot_record[slots] = row
-        self.slot_step[slots] = step
-        self.length[record] = base + seg_len
+        base = self.length.index_select(0, record)
+        end = base + seg_len
+        self._ensure_length(int(end.max()))
+        # step of each row within its record: its position in the write, shifted per segment
+        row = record.repeat_interleave(seg_len, output_size=n)
+        step = (base - start).repeat_interleave(seg_len, output_size=n)
+        step += torch.arange(n, device=d)
+        width = self.record_slots.shape[1]
+        self.record_slots.view(-1).index_copy_(0, row * width + step, slots)
+        self.slot_record.index_copy_(0, slots, row)
+        self.slot_step.index_copy_(0, slots, step)
+        self.length.index_copy_(0, record, end)
         if energy is not None:
-            energy = energy.to(self.device, torch.float64)
-            self.energy[record] = (energy if order is None else energy[order])[last]
+            # energy is in the written order, ``last`` in the grouped one
+            at = last if order is None else order.index_select(0, last)
+            self.energy.index_copy_(0, record, energy.to(d, torch.float64).index_select(0, at))
 
-        closed = record[done[last]]
-        self.open[closed] = False
-        intact = self.valid[closed]
+        closed = record[done.index_select(0, last)]
+        self.open.index_fill_(0, closed, False)
+        intact = self.valid.index_select(0, closed)
         self._release(closed[~intact])
         return WriteResult(closed[intact], removed)
 
@@ -240,11 +255,13 @@ class TrajectoryIndex:
         """
         if not rows.numel():
             return rows
-        table = self.record_slots[rows]  # [d, L]
-        written = torch.arange(table.shape[1], device=self.device) < self.length[rows].unsqueeze(-1)
+        table = self.record_slots.index_select(0, rows)  # [d, L]
+        length = self.length.index_select(0, rows).unsqueeze(-1)
+        written = torch.arange(table.shape[1], device=self.device) < length
         slots = table[written]
         owner = rows.unsqueeze(-1).expand_as(table)[written]
-        self.slot_record[slots[self.slot_record[slots] == owner]] = -1
+        mine = slots[self.slot_record.index_select(0, slots) == owner]
+        self.slot_record.index_fill_(0, mine, -1)
         if pick is None:
             return rows[:0]
         return slots[pick.unsqueeze(-1).expand_as(table)[written]]
