@@ -95,7 +95,8 @@ def _storage_table(storage: Storage) -> TensorDictBase:
 
 
 def _column(table: TensorDictBase, key: NestedKey, hint: str) -> torch.Tensor:
-    column = table.get(key, None)
+    # keys are unravelled (a str or a tuple of str): skip get()'s key parsing
+    column = table._get_tuple(key, None) if type(key) is tuple else table._get_str(key, None)
     if column is None:
         raise KeyError(f"{key!r} is not in the replay buffer's storage: {hint}.")
     return column
@@ -184,7 +185,9 @@ class _Hindsight:
             raise ValueError(
                 "Hindsight samplers need a flat storage (one-dimensional write indices)."
             )
-        slots = torch.as_tensor(index, dtype=torch.long).reshape(-1)
+        if not (type(index) is torch.Tensor and index.dtype is torch.long and index.ndim == 1):
+            index = torch.as_tensor(index, dtype=torch.long).reshape(-1)
+        slots = index
         if self._index is None:
             device = _column(table, self.done_key, "frames need TorchRL's done flag").device
             self._index = TrajectoryIndex(storage.max_size, device)
@@ -246,17 +249,16 @@ class _Hindsight:
 
         One gather per column; the energy check is one reduction and one host sync.
         """
-        device = slots.device
         done = _per_step(table, self.done_key, "frames need TorchRL's done flag")
-        done = done.index_select(0, slots.to(done.device)).to(device)
+        if done.device != slots.device:  # the index lives on the storage's device
+            slots = slots.to(done.device)
+        done = done.index_select(0, slots)
         key = None
         if self._index.keyed:
-            key = _per_step(table, self.traj_key, "trajectory ids")
-            key = key.index_select(0, slots.to(key.device)).to(device)
+            key = _per_step(table, self.traj_key, "trajectory ids").index_select(0, slots)
         energy = None
         if self._needs_energy:
-            energy = _per_step(table, self.energy_key, _ENERGY_HINT)
-            energy = energy.index_select(0, slots.to(energy.device)).to(device)
+            energy = _per_step(table, self.energy_key, _ENERGY_HINT).index_select(0, slots)
             if slots.numel():
                 low, high = torch.aminmax(energy)  # NaN propagates to both
                 if not (float(low) >= 0 and float(high) < math.inf):
