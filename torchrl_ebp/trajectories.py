@@ -85,6 +85,8 @@ class TrajectoryIndex:
         self.valid = torch.zeros(K, dtype=torch.bool, device=d)
         self.energy = torch.zeros(K, dtype=torch.float64, device=d)
         self.key = torch.zeros(K, dtype=torch.long, device=d)
+        self._n_open = 0  # int(open.sum()), kept on the host
+        self._true = torch.ones(1, dtype=torch.bool, device=d)
 
     # ---- queries ----------------------------------------------------------------------------
     def drawable(self, include_incomplete: bool = False) -> torch.Tensor:
@@ -114,14 +116,16 @@ class TrajectoryIndex:
         """Marks ``slots`` ``[n]`` overwritten; returns the slots that left the sampleable set."""
         owners = self.slot_record.index_select(0, slots).unique()  # sorted: a -1 comes first
         self.slot_record.index_fill_(0, slots, -1)
-        if owners.numel() and owners[0] < 0:
+        if owners.numel() and int(owners[0]) < 0:
             owners = owners[1:]
         if not owners.numel():
             return owners
-        dead = owners[~self.open.index_select(0, owners)]
-        was_sampleable = self.valid.index_select(0, dead)
+        # A closed record that still owns slots is intact (one that loses a slot once closed is
+        # released at once, one that lost a slot while open is released when it closes), so
+        # every closed owner leaves the sampleable set now, with all of its slots.
+        dead = owners[~self.open.index_select(0, owners)] if self._n_open else owners
         self.valid.index_fill_(0, owners, False)
-        return self._release(dead, was_sampleable)
+        return self._release(dead, check_owner=False)
 
     def abandon(self, slots: torch.Tensor) -> torch.Tensor:
         """Invalidates ``slots`` whose new content could not be read, and every open record.
@@ -164,50 +168,64 @@ class TrajectoryIndex:
             return WriteResult(torch.zeros(0, dtype=torch.long, device=d), removed)
         done = done.to(d)
         # a segment: rows of one id up to and including a done
-        boundary = torch.empty(n, dtype=torch.bool, device=d)
-        boundary[0] = True
         if key is None:
             order = None
-            boundary[1:] = done[:-1]
+            boundary = torch.cat((self._true, done[:-1]))
         else:
             # group rows by trajectory id, keeping the written (time) order within a group
             key, order = torch.sort(key.to(d), stable=True)
             slots, done = slots.index_select(0, order), done.index_select(0, order)
-            torch.logical_or(key[1:] != key[:-1], done[:-1], out=boundary[1:])
-        start = boundary.nonzero().squeeze(-1)  # [S]
+            boundary = torch.cat((self._true, (key[1:] != key[:-1]).logical_or_(done[:-1])))
+        start = boundary.nonzero().view(-1)  # [S]
         seg_len = torch.diff(start, append=start.new_full((1,), n))
         last = start + seg_len - 1
-        if key is None:
-            seg_key = torch.zeros_like(start)
-            first = torch.zeros_like(boundary[: start.numel()])
-            first[0] = True  # only the stream's first segment may continue an open record
-        else:
-            seg_key = key.index_select(0, start)
-            first = torch.ones_like(boundary[: start.numel()])  # the first segment of its id
-            first[1:] = seg_key[1:] != seg_key[:-1]
+        S = start.numel()
 
-        record = self._continued_records(seg_key, first)
-        new = (record < 0).nonzero().squeeze(-1)
-        if new.numel():
-            rows = self._allocate(new.numel())
-            if new.numel() == record.numel():
-                record = rows
+        if self._n_open:
+            # only the first segment of an id can continue an open record with that id
+            if key is None:
+                seg_key = torch.zeros_like(start)
+                first = torch.zeros_like(boundary[:S])
+                first[0] = True
             else:
-                record[new] = rows
+                seg_key = key.index_select(0, start)
+                first = torch.cat((self._true, seg_key[1:] != seg_key[:-1]))
+            record = self._continued_records(seg_key, first)
+            new = (record < 0).nonzero().view(-1)
+            fresh = new.numel() == S
+        else:
+            fresh = True
+        if fresh:  # every segment starts a record
+            record = self._allocate(S)
+            if key is None:
+                self.key.index_fill_(0, record, 0)
+            else:
+                self.key.index_copy_(0, record, key.index_select(0, start))
+            rows = record
+        elif new.numel():
+            rows = self._allocate(new.numel())
+            record[new] = rows
             self.key.index_copy_(0, rows, seg_key.index_select(0, new))
+        else:
+            rows = record[:0]
+        if rows.numel():
             self.length.index_fill_(0, rows, 0)
             self.open.index_fill_(0, rows, True)
             self.valid.index_fill_(0, rows, True)
         if lost_prefix:
             self.valid[record[0]] = False
 
-        base = self.length.index_select(0, record)
-        end = base + seg_len
-        self._ensure_length(int(end.max()))
         # step of each row within its record: its position in the write, shifted per segment
         row = record.repeat_interleave(seg_len, output_size=n)
-        step = (base - start).repeat_interleave(seg_len, output_size=n)
-        step += torch.arange(n, device=d)
+        if fresh:
+            end = seg_len
+            step = torch.arange(n, device=d).sub_(start.repeat_interleave(seg_len, output_size=n))
+        else:
+            base = self.length.index_select(0, record)
+            end = base + seg_len
+            step = (base - start).repeat_interleave(seg_len, output_size=n)
+            step += torch.arange(n, device=d)
+        self._ensure_length(int(end.max()))
         width = self.record_slots.shape[1]
         self.record_slots.view(-1).index_copy_(0, row * width + step, slots)
         self.slot_record.index_copy_(0, slots, row)
@@ -220,6 +238,9 @@ class TrajectoryIndex:
 
         closed = record[done.index_select(0, last)]
         self.open.index_fill_(0, closed, False)
+        self._n_open += rows.numel() - closed.numel()
+        if fresh and not lost_prefix:  # new records are intact
+            return WriteResult(closed, removed)
         intact = self.valid.index_select(0, closed)
         self._release(closed[~intact])
         return WriteResult(closed[intact], removed)
@@ -248,23 +269,27 @@ class TrajectoryIndex:
             free = (~(self.open | self.valid)).nonzero().squeeze(-1)
         return free[:m]
 
-    def _release(self, rows: torch.Tensor, pick: torch.Tensor | None = None) -> torch.Tensor:
-        """Detaches the slots still owned by dead ``rows`` ``[d]`` so the rows can be recycled.
+    def _release(self, rows: torch.Tensor, *, check_owner: bool = True) -> torch.Tensor:
+        """Detaches the slots still owned by dead ``rows`` ``[d]`` so the rows can be recycled;
+        returns the slots their records held.
 
-        Returns the slots of the rows where ``pick`` ``[d]`` bool is set (none by default).
+        ``record_slots`` is ``-1`` past each record's length (rows are cleared here), so the
+        written steps are the entries ``>= 0``. ``check_owner=False``: the caller knows every
+        slot of ``rows`` is owned by its row or already detached.
         """
         if not rows.numel():
             return rows
         table = self.record_slots.index_select(0, rows)  # [d, L]
-        length = self.length.index_select(0, rows).unsqueeze(-1)
-        written = torch.arange(table.shape[1], device=self.device) < length
+        written = table >= 0
         slots = table[written]
-        owner = rows.unsqueeze(-1).expand_as(table)[written]
-        mine = slots[self.slot_record.index_select(0, slots) == owner]
-        self.slot_record.index_fill_(0, mine, -1)
-        if pick is None:
-            return rows[:0]
-        return slots[pick.unsqueeze(-1).expand_as(table)[written]]
+        if check_owner:
+            owner = rows.unsqueeze(-1).expand_as(table)[written]
+            mine = slots[self.slot_record.index_select(0, slots) == owner]
+            self.slot_record.index_fill_(0, mine, -1)
+        else:
+            self.slot_record.index_fill_(0, slots, -1)
+        self.record_slots.index_fill_(0, rows, -1)
+        return slots
 
     def _grow_records(self, K: int) -> None:
         extra = K - self.length.numel()
@@ -313,6 +338,12 @@ class TrajectoryIndex:
         for name in self._TENSORS:
             setattr(self, name, state[name].to(self.device).clone())
         self.keyed = state["keyed"]
+        self._n_open = int(self.open.sum())
+        # states written before record_slots was kept -1 past each length and in free rows
+        steps = torch.arange(self.record_slots.shape[1], device=self.device)
+        unused = steps >= self.length.unsqueeze(-1)
+        unused |= ~(self.open | self.valid).unsqueeze(-1)
+        self.record_slots[unused] = -1
 
     def __repr__(self) -> str:
         return (
