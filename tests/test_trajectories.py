@@ -175,3 +175,27 @@ def test_matches_a_mirror_of_the_ring(capacity, episodes, chunks, keyed):
             for r in rows
         )
         assert found == intact
+        _check_invariants(index)
+
+
+def _check_invariants(index: TrajectoryIndex) -> None:
+    """``record_slots`` is -1 past each length and in free rows; the host-side open count."""
+    steps = torch.arange(index.record_slots.shape[1])
+    unused = (steps >= index.length.unsqueeze(-1)) | ~(index.open | index.valid).unsqueeze(-1)
+    assert (index.record_slots[unused] == -1).all()
+    assert index._n_open == int(index.open.sum())
+
+
+def test_load_state_cleans_stale_record_slots():
+    index = TrajectoryIndex(8)
+    index.write(_t(0, 1, 2), _done(False, True, False), key=_t(4, 4, 5))
+    state = index.state_dict()
+    # a state whose free rows and tails still hold old slots (as older versions left them)
+    state["record_slots"][state["record_slots"] < 0] = 7
+    other = TrajectoryIndex(8)
+    other.load_state_dict(state)
+    _check_invariants(other)
+    assert _trajectories(other) == _trajectories(index) == [(4, [0, 1])]
+    other.write(_t(3, 0), _done(True, True), key=_t(5, 6))  # overwrites traj 4
+    assert _trajectories(other) == [(5, [2, 3]), (6, [0])]
+    _check_invariants(other)

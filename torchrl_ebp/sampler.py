@@ -10,12 +10,15 @@ and the relabel (:mod:`torchrl_ebp.her`); they differ only in how a transition i
 **How they plug into a buffer.** The samplers need no buffer subclass. TorchRL's writers
 call ``ReplayBuffer.mark_update(index)`` after every write, which forwards
 ``sampler.mark_update(index, storage=storage)`` (TorchRL's ``StreamingSliceSampler`` observes
-writes the same way): the new rows are read there (the done flag, trajectory id and energy
-at the written slots only) and the bookkeeping is updated eagerly. Deferring it to the next
-``sample`` would be cheaper for many small writes, but writes that lap the ring between two
-samples would then leave only their last content to read, and the trajectories they cut
-could no longer be told apart. The draw tables are rebuilt lazily, on the first sample after
-a write (``O(#trajectories)``). ``sample(storage, B)``
+writes the same way). There the new rows are read (the done flag, trajectory id and energy
+at the written slots only: one gather per column) and checked, so a bad write raises in the
+``extend`` that brings it; the bookkeeping itself is queued and done in one batch
+(:meth:`_Hindsight._flush`, one ``TrajectoryIndex.write`` of all queued rows) by the next
+``sample``, ``len``-style query or checkpoint. Because the rows are read when written, writes
+that lap the ring between two samples lose nothing; a write that touches a slot still in the
+queue flushes the queue first, so the queued writes are always disjoint and their
+concatenation is recorded exactly as one write after the other would be. The draw tables are
+rebuilt lazily, on the first sample after a write (``O(#trajectories)``). ``sample(storage, B)``
 draws the slots and the goal source steps, gathers the ``B`` candidate goals and stashes
 them in a thread-local (prefetching runs ``_sample`` in worker threads). Both
 ``ReplayBuffer._sample`` and ``TensorDictReplayBuffer._sample`` then call
@@ -28,6 +31,15 @@ transform, which would clobber what the transform produced. ``info`` carries onl
 ``"priority_weight"`` (when enabled), the key TorchRL losses read.
 
 The batch is a copy: stored data stays raw (goal normalisation belongs to the networks).
+
+**Host syncs (CUDA).** A warm ``EnergyPrioritizedSampler.sample`` and the relabel run no
+``.item()``/``int()``: every step is a tensor op over ``B`` rows. After a write, the first
+sample flushes the queue (``TrajectoryIndex.write`` sizes its work with ``nonzero`` and an
+``int(max)``) and rebuilds the tables (``int`` of the drawable step count, ``float`` of the
+priority total): a few syncs once per write, none per batch. ``mark_update`` syncs up to three
+times per write (the energy check's min and max, the queued-slot overlap test).
+``HERPrioritizedSampler.sample`` reads the sum tree's total and minimum on the host (TorchRL's
+tree API) and syncs once more to check for zero-priority draws.
 """
 
 from __future__ import annotations

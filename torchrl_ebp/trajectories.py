@@ -37,8 +37,8 @@ class TrajectoryIndex:
 
     Per record row (a table of ``K`` rows that grows on demand, rows are recycled):
 
-    - ``record_slots`` ``[K, L]`` long: slot of step ``t`` for ``t < length`` (``L`` grows
-      when a longer trajectory appears);
+    - ``record_slots`` ``[K, L]`` long: slot of step ``t`` for ``t < length``, ``-1`` past it
+      and in free rows (``L`` grows when a longer trajectory appears);
     - ``length`` ``[K]`` long, ``open`` ``[K]`` bool (its last step is not written yet),
       ``valid`` ``[K]`` bool (no slot of it was overwritten), ``energy`` ``[K]`` float64
       (the energy read at its latest step), ``key`` ``[K]`` long (external trajectory id).
