@@ -1,0 +1,79 @@
+# DDPG + HER (+ EBP / PER) on the gymnasium-robotics goal tasks (Zhao & Tresp, CoRL 2018).
+# Every value here is the authors' setting (torchrl_ebp SPEC §4) unless its comment says otherwise.
+defaults:
+  - env: fetch_reach
+  - sampler: ebp
+  - logger: csv
+  - _self_
+  - override hydra/job_logging: stdout
+
+seed: 1
+device: auto              # auto (CUDA when present) | cpu | cuda | cuda:N: the learner's device
+run_dir: runs/${env.name}/${sampler.name}/seed${seed}   # logs, config.yaml, checkpoint
+resume: null              # the run_dir of an earlier run: continue it from its checkpoint
+
+# Schedule: an epoch is `cycles` cycles, then `eval_episodes` deterministic test episodes per
+# worker; a cycle is `episodes_per_cycle` whole episodes per worker, `batches` updates, then
+# one polyak update of the target networks.
+epochs: 50
+cycles: 50
+episodes_per_cycle: 2
+batches: 40
+eval_episodes: 10
+batch_size: 256
+buffer_size: 1000000      # transitions
+
+collector:
+  num_workers: 1          # one env per worker; > 1 uses MultiSyncCollector (the authors ran 19)
+
+her:
+  strategy: future        # future | final | episode | random
+  ratio: 0.8              # probability to relabel a sampled transition: k/(k+1), k = 4
+
+network:
+  hidden: [256, 256, 256] # ReLU MLPs, actor and critic
+
+optim:
+  actor_lr: 1.0e-3
+  critic_lr: 1.0e-3
+  polyak: 0.95            # target <- polyak * target + (1 - polyak) * online
+  action_l2: 1.0          # actor loss += action_l2 * mean((pi / max_u)^2)
+
+exploration:
+  noise_eps: 0.2          # Gaussian noise std, times max_u
+  random_eps: 0.3         # probability of a uniform random action
+
+normalizer:               # running mean/std of observations and goals, inside both networks
+  clip_obs: 200.0         # inputs clipped to [-clip_obs, clip_obs] first
+  clip_range: 5.0         # normalised values clipped to [-clip_range, clip_range]
+  eps: 0.01               # lower bound of the std
+
+hydra:
+  run:
+    dir: .                # outputs go to run_dir, not to a Hydra directory
+  output_subdir: null
+  job:
+    chdir: false
+  help:
+    app_name: ddpg_her_ebp
+    header: |
+      DDPG + HER with Energy-Based Prioritization (EBP), uniform HER or PER on the
+      gymnasium-robotics Fetch and ShadowHand tasks.
+
+        python recipes/ddpg_her_ebp.py env=fetch_push sampler=ebp seed=1
+        python recipes/ddpg_her_ebp.py env=fetch_reach epochs=5 cycles=10 collector.num_workers=2
+        python recipes/ddpg_her_ebp.py resume=runs/fetch_push/ebp/seed1 epochs=100
+        python recipes/plot.py runs/fetch_push/ebp/seed* -o curves.png
+
+      Each env preset carries the env id, T (horizon), gamma = 1 - 1/T, the goal size, the
+      reward function and the energy preset (E_max = energy.clip_max). Every key below can be
+      overridden with key=value. Ctrl-C stops after the current cycle and checkpoints.
+    footer: |
+      Hydra flags (--cfg job, --multirun, ...): python recipes/ddpg_her_ebp.py --hydra-help
+    template: |
+      ${hydra.help.header}
+      == Config groups (pick one with group=option) ==
+      $APP_CONFIG_GROUPS
+      == Config ==
+      $CONFIG
+      ${hydra.help.footer}

@@ -1,0 +1,2 @@
+# TorchRL TensorboardLogger into run_dir (needs: pip install tensorboard).
+backend: tensorboard

@@ -1,0 +1,202 @@
+"""DDPG + HER with Energy-Based Prioritization (Zhao & Tresp, CoRL 2018), uniform HER or PER.
+
+    python recipes/ddpg_her_ebp.py env=fetch_push sampler=ebp seed=1
+    python recipes/ddpg_her_ebp.py --help
+
+A cycle writes ``episodes_per_cycle`` whole episodes per worker into the replay buffer and
+updates the obs/goal normalisers from them, runs ``batches`` DDPG updates on relabeled batches,
+then one polyak update of the targets. An epoch is ``cycles`` cycles, then ``eval_episodes``
+deterministic episodes per worker (success = ``is_success`` at the last step), logging and a
+checkpoint. The builders are in ``utils.py``; the hyperparameters in ``config/``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import hydra
+import tqdm
+from hydra.utils import instantiate
+from omegaconf import DictConfig
+from utils import (
+    GracefulInterrupt,
+    Progress,
+    check_env,
+    check_episodes,
+    env_maker,
+    load_checkpoint,
+    make_agent,
+    make_collector,
+    make_logger,
+    make_loss,
+    make_optimizers,
+    make_replay_buffer,
+    per_beta,
+    prepare_run_dir,
+    resolve_device,
+    save_checkpoint,
+    seed_everything,
+    shutdown,
+    update_normalizers,
+)
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="config")
+def main(cfg: DictConfig) -> None:
+    # ---- run directory, device, seeds: every input error is raised here, before any work
+    run_dir, checkpoint = prepare_run_dir(cfg)
+    device = resolve_device(cfg.device)
+    seed_everything(cfg.seed)
+
+    # ---- env (checked against its preset), agent, loss, optimisers, replay buffer
+    reward_fn = instantiate(cfg.env.reward)
+    env = env_maker(cfg.env)()
+    check_env(env, cfg.env, reward_fn)
+    actor, critic, exploration_policy, normalizers = make_agent(cfg, env, device)
+    max_u = float(env.action_spec_unbatched.space.high.max())
+    env.close()
+    loss_module, target_updater = make_loss(cfg, actor, critic, max_u)
+    optimizers = make_optimizers(cfg, actor, critic)
+    rb = make_replay_buffer(cfg, reward_fn)
+
+    # ---- collectors: training episodes with exploration, deterministic test episodes
+    interrupt = GracefulInterrupt()
+    with interrupt.ignored():  # workers ignore Ctrl-C; the loop stops them cleanly
+        collector = make_collector(
+            cfg,
+            exploration_policy,
+            episodes=cfg.episodes_per_cycle,
+            deterministic=False,
+            device=device,
+        )
+        evaluator = make_collector(
+            cfg, actor, episodes=cfg.eval_episodes, deterministic=True, device=device
+        )
+    train_batches, test_batches = iter(collector), iter(evaluator)
+
+    # ---- resume: learner, buffer, counters and RNG states (last, so nothing draws after them)
+    progress = Progress()
+    if checkpoint is not None:
+        progress = load_checkpoint(run_dir, checkpoint, loss_module, optimizers, rb)
+    logger = make_logger(cfg, run_dir, None if checkpoint is None else checkpoint["logger"])
+    interrupt.install()
+    workers = cfg.collector.num_workers
+    buffer_episodes = cfg.buffer_size // cfg.env.horizon
+
+    start = time.perf_counter() - progress.elapsed
+    pbar = tqdm.tqdm(
+        total=cfg.epochs * cfg.cycles,
+        initial=progress.epoch * cfg.cycles + progress.cycle,
+        unit="cycle",
+        dynamic_ncols=True,
+    )
+    try:
+        while progress.epoch < cfg.epochs and not interrupt.requested:
+            while progress.cycle < cfg.cycles and not interrupt.requested:
+                # 1. collect whole episodes from seeded resets (so a resumed run replays the same
+                #    episodes), store them, update the normalisers
+                t0 = time.perf_counter()
+                collector.update_policy_weights_()
+                collector.set_seed(cfg.seed + progress.env_steps)
+                collector.reset()
+                episodes = next(train_batches)  # [workers * episodes_per_cycle * T]
+                check_episodes(episodes, workers * cfg.episodes_per_cycle)
+                rb.extend(episodes)
+                update_normalizers(normalizers, episodes, cfg)
+                progress.add_episodes(episodes, buffer_episodes)
+                t1 = time.perf_counter()
+
+                # 2. DDPG updates on relabeled batches
+                for _ in range(cfg.batches):
+                    if cfg.sampler.name == "per":
+                        rb.sampler.beta = per_beta(cfg, progress.updates)
+                    batch = rb.sample()  # [batch_size], relabeled, on the buffer's device (CPU)
+                    loss = loss_module(batch.to(device))
+                    for optimizer in optimizers:
+                        optimizer.zero_grad()
+                    (loss["loss_actor"] + loss["loss_value"]).backward()
+                    for optimizer in optimizers:
+                        optimizer.step()
+                    if (
+                        cfg.sampler.name == "per"
+                    ):  # DDPGLoss's td_error is delta^2; PER wants |delta|
+                        rb.update_priority(batch["index"], loss["td_error"].sqrt().cpu())
+                    progress.updates += 1
+                    progress.add(
+                        loss_actor=loss["loss_actor"],
+                        loss_critic=loss["loss_value"],
+                        action_l2=loss["loss_action_l2"],
+                        q_mean=loss["pred_value"].mean(),
+                    )
+
+                # 3. one polyak update of the targets
+                target_updater.step()
+                t2 = time.perf_counter()
+                progress.add(collect_time=t1 - t0, update_time=t2 - t1)
+                progress.cycle += 1
+                pbar.update(1)
+            if progress.cycle < cfg.cycles:  # interrupted mid-epoch
+                break
+
+            # ---- end of epoch: test episodes, log, checkpoint
+            evaluator.update_policy_weights_()
+            evaluator.set_seed(cfg.seed + 10**9 + progress.epoch * workers)
+            evaluator.reset()
+            test = next(test_batches)  # [workers * eval_episodes * T]
+            check_episodes(test, workers * cfg.eval_episodes)
+            test_success = (
+                test["next", "is_success"][test["next", "done"].squeeze(-1)].mean().item()
+            )
+            means = progress.means()
+            energy = progress.episode_energy
+            steps_per_cycle = workers * cfg.episodes_per_cycle * cfg.env.horizon
+            metrics = {
+                "test/success": test_success,
+                "train/success": means["train_success"],
+                "train/loss_actor": means["loss_actor"],
+                "train/loss_critic": means["loss_critic"],
+                "train/action_l2": means["action_l2"],
+                "train/q_mean": means["q_mean"],
+                "buffer/energy_mean": energy.mean().item(),
+                "buffer/energy_max": energy.max().item(),
+                "buffer/zero_energy_fraction": (energy == 0).float().mean().item(),
+                "buffer/transitions": len(rb),
+                "time/env_steps_per_s": steps_per_cycle / means["collect_time"],
+                "time/updates_per_s": cfg.batches / means["update_time"],
+                "time/wall": time.perf_counter() - start,
+                "progress/epoch": progress.epoch + 1,
+                "progress/env_steps": progress.env_steps,
+                "progress/updates": progress.updates,
+            }
+            if cfg.sampler.name == "per":
+                metrics["train/per_beta"] = rb.sampler.beta
+            logger.log_metrics(metrics, step=progress.env_steps)
+            progress.epoch, progress.cycle, progress.epoch_sums = progress.epoch + 1, 0, {}
+            summary = dict(
+                epoch=progress.epoch,
+                steps=progress.env_steps,
+                success=f"{test_success:.3f}",
+                sps=f"{metrics['time/env_steps_per_s']:.0f}",
+                ups=f"{metrics['time/updates_per_s']:.0f}",
+            )
+            pbar.set_postfix(summary)
+            pbar.write(" ".join(f"{key}={value}" for key, value in summary.items()))
+            progress.elapsed = time.perf_counter() - start
+            save_checkpoint(run_dir, cfg, progress, loss_module, optimizers, rb, logger)
+        if interrupt.requested:
+            progress.elapsed = time.perf_counter() - start
+            save_checkpoint(run_dir, cfg, progress, loss_module, optimizers, rb, logger)
+            pbar.write(
+                f"checkpoint saved at epoch {progress.epoch}, cycle {progress.cycle}: "
+                f"continue with resume={run_dir}"
+            )
+    finally:
+        pbar.close()
+        shutdown(collector, evaluator)
+    if interrupt.requested:
+        sys.exit(130)  # the shell's code for Ctrl-C: the run stopped early, its checkpoint is saved
+
+
+if __name__ == "__main__":
+    main()

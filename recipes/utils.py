@@ -1,0 +1,776 @@
+"""Builders and helpers of ``ddpg_her_ebp.py``: env, collectors, replay buffer, agent, loss,
+normaliser updates, logger, checkpoints (in the layout of TorchRL's sota-implementations).
+
+Data are flat collector frames, one row per env step (keys: ``docs/DESIGN.md``); ``E`` below is
+a number of episodes, ``T`` the horizon, ``B`` a batch size, ``O``/``G``/``A`` the observation,
+goal and action sizes.
+"""
+
+# ruff: noqa: E402  (MuJoCo is imported before torchrl, see below)
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import random
+import shutil
+import signal
+from collections.abc import Callable
+from contextlib import contextmanager
+from pathlib import Path
+
+INSTALL_HINT = (
+    "install the simulator stack pinned in pyproject.toml: pip install 'mujoco>=3.3,<3.4' "
+    "gymnasium-robotics==1.4.2"
+)
+GL_HINT = (
+    "MuJoCo could not set up its OpenGL backend (MUJOCO_GL={gl!r}). Training renders nothing: "
+    "unset MUJOCO_GL, or install the backend's system libraries (egl: libegl1, osmesa: "
+    "libosmesa6; glfw needs a display)."
+)
+try:  # first, because torchrl imports MuJoCo too: a broken install or GL backend fails here
+    import mujoco  # noqa: F401
+except ModuleNotFoundError:
+    pass  # make_env says that the tasks need it
+except Exception as err:
+    gl = os.environ.get("MUJOCO_GL")
+    raise RuntimeError(
+        f"MuJoCo failed to import: {type(err).__name__}: {err}. "
+        + (INSTALL_HINT if gl is None else GL_HINT.format(gl=gl))
+    ) from err
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import Compose, DoubleToFloat, GymEnv, TransformedEnv
+from torchrl.envs.libs.gym import default_info_dict_reader
+from torchrl.envs.utils import ExplorationType
+from torchrl.modules import MLP, AdditiveGaussianModule, EGreedyModule, TanhModule, ValueOperator
+from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.objectives.utils import ValueEstimators
+from torchrl.objectives.value import TD0Estimator
+from torchrl.record.loggers import Logger, get_logger
+from torchrl.weight_update import SharedMemWeightSyncScheme
+
+from torchrl_ebp.energy import check_energy_params
+from torchrl_ebp.her import goal_steps, uniforms
+from torchrl_ebp.normalizers import RunningNormalizer
+from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
+from torchrl_ebp.transforms import TrajectoryEnergy
+
+CONFIG_DIR = Path(__file__).parent / "config"
+CHECKPOINT = "checkpoint.pt"
+# Keys a resumed run may change; everything else must match the checkpoint's config.
+RESUMABLE_KEYS = ("resume", "run_dir", "epochs", "device")
+
+
+def presets(group: str) -> list[str]:
+    """The option names of a config group, e.g. ``presets("env")``."""
+    return sorted(path.stem for path in (CONFIG_DIR / group).glob("*.yaml"))
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` is CUDA when present, else CPU; an explicit ``cuda`` needs a GPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            f"device={device} but no CUDA device is available; use device=auto or cpu."
+        )
+    return device
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+# ====================================================================
+# Environment
+# -----------
+
+
+def make_env(env_id: str, energy: dict) -> TransformedEnv:
+    """``GymEnv(env_id)`` with ``is_success`` read from the info dict, float32 goals and the
+    streaming trajectory energy (``("next", "transition_energy")``,
+    ``("next", "trajectory_energy")``).
+
+    Module-level (and called through ``functools.partial``) so that collector workers can
+    unpickle it. Simulator problems (no mujoco, a broken GL backend) raise with a hint.
+    """
+    import gymnasium
+
+    try:
+        import gymnasium_robotics
+
+        gymnasium.register_envs(gymnasium_robotics)
+        env = GymEnv(env_id)
+    except gymnasium.error.DependencyNotInstalled as err:
+        raise RuntimeError(f"{env_id} needs MuJoCo: {err}. {INSTALL_HINT}") from err
+    except ModuleNotFoundError as err:
+        if err.name != "mujoco":
+            raise
+        raise RuntimeError(
+            f"{env_id} needs MuJoCo, which is not installed. {INSTALL_HINT}"
+        ) from err
+    except gymnasium.error.Error as err:
+        raise ValueError(
+            f"env.id={env_id!r}: {err}. The presets are env={{{','.join(presets('env'))}}}."
+        ) from err
+    except Exception as err:
+        gl = os.environ.get("MUJOCO_GL")
+        if gl is not None or "GL" in str(err):
+            raise RuntimeError(
+                f"{env_id}: {type(err).__name__}: {err}. {GL_HINT.format(gl=gl)}"
+            ) from err
+        raise
+    env.set_info_dict_reader(default_info_dict_reader(["is_success"]))
+    return TransformedEnv(env, Compose(DoubleToFloat(), TrajectoryEnergy(**energy)))
+
+
+def env_maker(env_cfg: DictConfig) -> Callable[[], TransformedEnv]:
+    """A picklable ``make_env`` for the preset ``env_cfg``."""
+    return functools.partial(make_env, env_cfg.id, OmegaConf.to_container(env_cfg.energy))
+
+
+def gym_env(env: TransformedEnv):
+    """The unwrapped gymnasium env inside ``make_env``'s env."""
+    return env.base_env._env.unwrapped
+
+
+def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> None:
+    """Checks the preset ``env_cfg`` against the live env before any training work.
+
+    Goal size, horizon and ``dt`` must match, the energy slices must fit the goal, and
+    ``reward_fn`` must reproduce the env's own ``compute_reward`` on the goals of a random
+    episode, on hindsight goals a few steps ahead and on goals moved 1 mm to 1 m away (so
+    successes and failures on both sides of the thresholds are compared).
+    """
+    hint = (
+        f"env={env_cfg.name} is the preset for {env_cfg.id}; pick the preset of your task "
+        f"(env={{{','.join(presets('env'))}}}) or override the mismatching key"
+    )
+    goal_dim = env.observation_spec["desired_goal"].shape[-1]
+    if goal_dim != env_cfg.goal_dim:
+        raise ValueError(
+            f"{env_cfg.id} has {goal_dim}-dim goals but the preset expects env.goal_dim="
+            f"{env_cfg.goal_dim}: {hint}."
+        )
+    try:
+        check_energy_params(goal_dim, **OmegaConf.to_container(env_cfg.energy))
+    except ValueError as err:
+        raise ValueError(f"env.energy does not fit {env_cfg.id}: {err} {hint}.") from err
+    unwrapped = gym_env(env)
+    if abs(unwrapped.dt - env_cfg.energy.dt) > 1e-9:
+        raise ValueError(
+            f"{env_cfg.id} has dt={unwrapped.dt} but env.energy.dt={env_cfg.energy.dt}: {hint}."
+        )
+    horizon = env.base_env._env.spec.max_episode_steps
+    if horizon != env_cfg.horizon:
+        raise ValueError(
+            f"{env_cfg.id} has episodes of {horizon} steps but env.horizon={env_cfg.horizon}: "
+            f"{hint}."
+        )
+    rollout = env.rollout(env_cfg.horizon, break_when_any_done=False)
+    achieved = rollout["next", "achieved_goal"]  # [T, G]
+    # the real goals, hindsight goals 1, 2, 4, ... steps ahead, and goals moved away from the
+    # achieved position by 1 mm to 1 m: distances on both sides of every threshold
+    moved = achieved.clone()
+    pos = slice(*env_cfg.energy.pos)
+    direction = torch.nn.functional.normalize(torch.randn_like(moved[:, pos]), dim=-1)
+    moved[:, pos] += torch.logspace(-3, 0, len(moved)).unsqueeze(-1) * direction
+    pairs = [(achieved, rollout["next", "desired_goal"]), (achieved, moved)] + [
+        (achieved[: len(achieved) - k], achieved[k:])
+        for k in (1, 2, 4, 8, 16, 32)
+        if k < len(achieved)
+    ]
+    achieved, goal = (torch.cat(column) for column in zip(*pairs, strict=True))
+    ours = reward_fn(achieved, goal).reshape(-1)
+    theirs = torch.as_tensor(
+        np.array(
+            [
+                unwrapped.compute_reward(a, g, {})
+                for a, g in zip(achieved.double().numpy(), goal.double().numpy(), strict=True)
+            ]
+        ),
+        dtype=ours.dtype,
+    )
+    if not torch.equal(ours, theirs):
+        raise ValueError(
+            f"env.reward ({OmegaConf.to_container(env_cfg.reward)}) disagrees with {env_cfg.id}'s "
+            f"compute_reward on {int((ours != theirs).sum())} of {ours.numel()} (achieved, "
+            f"desired) goal pairs of a random episode: {hint}."
+        )
+
+
+# ====================================================================
+# Collectors and replay buffer
+# ----------------------------
+
+
+def make_collector(
+    cfg: DictConfig,
+    policy: TensorDictModule,
+    *,
+    episodes: int,
+    deterministic: bool,
+    device: torch.device,
+) -> Collector | MultiSyncCollector:
+    """Yields ``episodes`` whole episodes per worker per batch, flat ``[workers·episodes·T]``.
+
+    Episodes never end early in these tasks (they are truncated at ``T``), so a batch of
+    ``episodes·T`` frames per worker is exactly ``episodes`` whole episodes; the first and every
+    following batch start on a reset. ``num_workers > 1`` runs one env per process.
+    """
+    kwargs = dict(
+        frames_per_batch=episodes * cfg.env.horizon * cfg.collector.num_workers,
+        total_frames=-1,
+        exploration_type=ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM,
+        env_device="cpu",
+        policy_device=device,
+        storing_device="cpu",
+        auto_register_policy_transforms=False,  # the policy needs no InitTracker
+    )
+    make = env_maker(cfg.env)
+    if cfg.collector.num_workers == 1:
+        return Collector(make, policy, **kwargs)
+    return MultiSyncCollector(
+        [make] * cfg.collector.num_workers,
+        policy,
+        cat_results=-1,
+        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+        **kwargs,
+    )
+
+
+def shutdown(*collectors: Collector | MultiSyncCollector) -> None:
+    """Stops the collectors and their weight-sync schemes.
+
+    TorchRL 0.15's ``collector.shutdown()`` leaves the schemes to their ``__del__``; the one of
+    a multi-process collector whose weights were never sent (an evaluator stopped by Ctrl-C
+    before its first epoch ended) then blocks the interpreter's exit, so they are shut here.
+    """
+    for collector in collectors:
+        collector.shutdown()
+        for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
+            scheme.shutdown()
+
+
+def check_episodes(batch: TensorDictBase, episodes: int) -> None:
+    """``batch`` ``[E·T]`` must hold ``episodes`` whole episodes (done exactly at their ends)."""
+    done = batch["next", "done"].reshape(-1)
+    if int(done.sum()) != episodes or not bool(done[-1]):
+        raise RuntimeError(
+            f"the collector returned {int(done.sum())} episode ends where {episodes} whole "
+            "episodes were expected: env.horizon must equal the env's max_episode_steps and the "
+            "task must not terminate early."
+        )
+
+
+def make_replay_buffer(cfg: DictConfig, reward_fn: Callable) -> TensorDictReplayBuffer:
+    """A stock TorchRL buffer whose sampler draws (EBP, uniform or PER) and relabels (HER).
+
+    ``rb.sample()`` ``[B]`` has ``desired_goal``, ``("next", "desired_goal")`` and
+    ``("next", "reward")`` relabeled, plus ``her_relabeled``, ``index`` and, for PER,
+    ``priority_weight``.
+    """
+    her = dict(reward_fn=reward_fn, strategy=cfg.her.strategy, her_ratio=cfg.her.ratio)
+    name = cfg.sampler.name
+    if name == "per":
+        sampler = HERPrioritizedSampler(
+            **her,
+            max_capacity=cfg.buffer_size,
+            alpha=cfg.sampler.alpha,
+            beta=cfg.sampler.beta_init,
+            eps=cfg.sampler.eps,
+        )
+    elif name == "ebp":
+        sampler = EnergyPrioritizedSampler(
+            **her, alpha=cfg.sampler.alpha, rank_based=cfg.sampler.rank_based, eps=cfg.sampler.eps
+        )
+    elif name == "uniform":
+        sampler = EnergyPrioritizedSampler(**her, prioritize=False)
+    else:
+        raise ValueError(f"sampler.name={name!r}: expected one of {presets('sampler')}.")
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(cfg.buffer_size), sampler=sampler, batch_size=cfg.batch_size
+    )
+
+
+def per_beta(cfg: DictConfig, updates: int) -> float:
+    """PER's importance exponent, linear from ``beta_init`` to ``beta_final`` over the run."""
+    total = cfg.epochs * cfg.cycles * cfg.batches
+    frac = min(1.0, updates / total)
+    return cfg.sampler.beta_init + frac * (cfg.sampler.beta_final - cfg.sampler.beta_init)
+
+
+# ====================================================================
+# Agent
+# -----
+
+
+class Rescale(nn.Module):
+    """``x / scale``: the critic reads actions in [-1, 1], as the baselines feed ``u / max_u``."""
+
+    def __init__(self, scale: float):
+        super().__init__()
+        self.scale = scale
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x / self.scale
+
+
+def make_mlp(in_features: int, out_features: int, cfg: DictConfig) -> MLP:
+    """ReLU MLP with Glorot-uniform weights and zero biases (TF's dense layers in the baselines)."""
+    mlp = MLP(
+        in_features=in_features,
+        out_features=out_features,
+        num_cells=list(cfg.network.hidden),
+        activation_class=nn.ReLU,
+    )
+    for layer in mlp.modules():
+        if isinstance(layer, nn.Linear):
+            nn.init.xavier_uniform_(layer.weight)
+            nn.init.zeros_(layer.bias)
+    return mlp
+
+
+def make_agent(cfg: DictConfig, env: TransformedEnv, device: torch.device):
+    """Actor, critic and the exploration policy, all reading raw ``observation``/``desired_goal``.
+
+    - actor  ``π(o, g) = max_u·tanh(MLP([ô, ĝ]))``: ``[B, O], [B, G] -> action [B, A]``;
+    - critic ``Q(o, g, a) = MLP([ô, ĝ, a/max_u])``: ``-> state_action_value [B, 1]``;
+    - exploration: ``π + N(0, (noise_eps·max_u)²)`` clipped to the action bounds, then with
+      probability ``random_eps`` a uniform random action (``EGreedyModule`` on a continuous spec).
+
+    ``ô``, ``ĝ`` are :class:`~torchrl_ebp.normalizers.RunningNormalizer` outputs; the two
+    normalisers are shared by actor and critic (and, through the loss, their targets).
+
+    Returns:
+        ``actor, critic, exploration_policy, (obs_normalizer, goal_normalizer)``.
+    """
+    action_spec = env.action_spec_unbatched
+    low, high = action_spec.space.low, action_spec.space.high
+    max_u = float(high.max())
+    if not (torch.all(high == max_u) and torch.all(low == -max_u)):
+        raise ValueError(
+            f"the action space must be [-max_u, max_u] in every dimension; got [{low}, {high}]."
+        )
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    goal_dim = env.observation_spec["desired_goal"].shape[-1]
+    action_dim = action_spec.shape[-1]
+    norm = dict(
+        eps=cfg.normalizer.eps,
+        clip_range=cfg.normalizer.clip_range,
+        clip_input=cfg.normalizer.clip_obs,
+    )
+    obs_normalizer, goal_normalizer = (
+        RunningNormalizer(obs_dim, **norm),
+        RunningNormalizer(goal_dim, **norm),
+    )
+    normalize = [
+        TensorDictModule(obs_normalizer, in_keys=["observation"], out_keys=["observation_norm"]),
+        TensorDictModule(goal_normalizer, in_keys=["desired_goal"], out_keys=["desired_goal_norm"]),
+    ]
+    actor = TensorDictSequential(
+        *normalize,
+        TensorDictModule(
+            make_mlp(obs_dim + goal_dim, action_dim, cfg),
+            in_keys=["observation_norm", "desired_goal_norm"],
+            out_keys=["action_param"],
+        ),
+        TanhModule(in_keys=["action_param"], out_keys=["action"], spec=action_spec),
+        selected_out_keys=["action"],
+    ).to(device)
+    critic = TensorDictSequential(
+        *normalize,
+        TensorDictModule(Rescale(max_u), in_keys=["action"], out_keys=["action_rescaled"]),
+        ValueOperator(
+            make_mlp(obs_dim + goal_dim + action_dim, 1, cfg),
+            in_keys=["observation_norm", "desired_goal_norm", "action_rescaled"],
+            out_keys=["state_action_value"],
+        ),
+        selected_out_keys=["state_action_value"],
+    ).to(device)
+    exploration_policy = TensorDictSequential(
+        actor,
+        AdditiveGaussianModule(
+            action_spec.to(device),
+            sigma_init=1.0,
+            sigma_end=1.0,
+            std=cfg.exploration.noise_eps * max_u,
+            device=device,
+        ),
+        EGreedyModule(
+            action_spec,
+            eps_init=float(cfg.exploration.random_eps),
+            eps_end=float(cfg.exploration.random_eps),
+            device=device,
+        ),
+    )
+    return actor, critic, exploration_policy, (obs_normalizer, goal_normalizer)
+
+
+@torch.no_grad()
+def update_normalizers(normalizers, episodes: TensorDictBase, cfg: DictConfig) -> None:
+    """Adds the relabeled transitions of new episodes to the obs and goal statistics.
+
+    As ``store_episode`` in the authors' ``baselines/her/ddpg.py``: ``E·T`` transitions are
+    drawn uniformly with replacement from the ``[E·T]`` new episodes, their goals relabeled
+    with the training strategy and ratio (``"random"`` draws its goals from the new episodes),
+    and ``observation`` and the relabeled ``desired_goal`` update the normalisers.
+    """
+    obs_normalizer, goal_normalizer = normalizers
+    done = episodes["next", "done"].reshape(-1)
+    n = done.numel()
+    first = torch.ones_like(done)
+    first[1:] = done[:-1]
+    rows = torch.arange(n)
+    start = torch.cummax(
+        torch.where(first, rows, 0), 0
+    ).values  # [n] first row of each row's episode
+    end = torch.flip(torch.cummin(torch.flip(torch.where(done, rows, n), (0,)), 0).values, (0,))
+    drawn = torch.randint(n, (n,))
+    step, length = drawn - start[drawn], (end - start + 1)[drawn]
+    coin, uniform = uniforms((2, n))
+    if cfg.her.strategy == "random":
+        source = torch.randint(n, (n,))
+    else:
+        source = start[drawn] + goal_steps(step, length, cfg.her.strategy, uniform)
+    goal = torch.where(
+        (coin < cfg.her.ratio).unsqueeze(-1),
+        episodes["next", "achieved_goal"][source],
+        episodes["desired_goal"][drawn],
+    )
+    obs_normalizer.update(episodes["observation"][drawn])
+    goal_normalizer.update(goal)
+
+
+# ====================================================================
+# Loss
+# ----
+
+
+class ClippedTD0Estimator(TD0Estimator):
+    """TD(0) target ``r + γ·Q'(s', π'(s'))`` clipped to ``[clip_min, clip_max]``.
+
+    The HER baselines clip the critic target to ``[-1/(1-γ), 0]``, the range of returns of
+    rewards in {-1, 0}. TorchRL's estimators do not clip; overriding ``value_estimate`` keeps
+    the rest of ``TD0Estimator`` (keys, target params, terminal masking) as it is.
+    """
+
+    def __init__(self, *, clip_min: float, clip_max: float, **kwargs):
+        super().__init__(**kwargs)
+        self.clip_min, self.clip_max = clip_min, clip_max
+
+    def value_estimate(self, tensordict, target_params=None, next_value=None, **kwargs):
+        target = super().value_estimate(
+            tensordict, target_params=target_params, next_value=next_value, **kwargs
+        )
+        return target.clamp(self.clip_min, self.clip_max)
+
+
+class HERDDPGLoss(DDPGLoss):
+    """``DDPGLoss`` with the three differences of the DDPG in the HER baselines.
+
+    1. The critic target is clipped to ``[-1/(1-γ), 0]``: :meth:`make_value_estimator` installs
+       a :class:`ClippedTD0Estimator` (still called as ``loss.make_value_estimator(gamma=γ)``).
+    2. The actor loss is ``-mean Q(s, π(s)) + action_l2·mean((π(s)/max_u)²)``.
+       ``DDPGLoss.loss_actor`` does not expose the action, so it is rewritten (same steps).
+    3. PER's importance weights ``w`` weight the critic loss only, as ``mean(w·δ²)`` like the
+       authors' PER code (TorchRL's weighted mean is ``Σ w·δ² / Σ w``); the actor loss ignores them.
+    4. The target networks read the online networks' buffers, i.e. the normaliser statistics,
+       as the baselines' target networks share the online ``o_stats``/``g_stats``.
+       ``SoftUpdate`` averages parameters only, so unshared target buffers would keep their
+       initial values for ever.
+
+    Output keys: those of ``DDPGLoss`` plus ``loss_action_l2`` (the penalty before its factor).
+    """
+
+    def __init__(
+        self, actor_network, value_network, *, action_l2: float, max_action: float, **kwargs
+    ):
+        super().__init__(actor_network, value_network, delay_actor=True, delay_value=True, **kwargs)
+        self.action_l2, self.max_action = action_l2, max_action
+        for name in ("actor_network", "value_network"):
+            online, target = getattr(self, f"{name}_params"), self._modules[f"target_{name}_params"]
+            for key, value in online.items(include_nested=True, leaves_only=True):
+                if not isinstance(value, nn.Parameter):
+                    target.set(key, value)
+
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        if value_type not in (None, ValueEstimators.TD0):
+            raise NotImplementedError(
+                f"{type(self).__name__} clips TD(0) targets only; got {value_type}."
+            )
+        gamma = hyperparams["gamma"]
+        estimator = ClippedTD0Estimator(
+            value_network=self.actor_critic,
+            clip_min=-1.0 / (1.0 - gamma),
+            clip_max=0.0,
+            **hyperparams,
+        )
+        super().make_value_estimator(estimator)
+        self._forward_value_estimator_keys()
+        return self
+
+    def _reduce_loss(self, loss, tensordict=None, *, mask=None, reduction=None, weights=None):
+        if weights is None:
+            return super()._reduce_loss(loss, tensordict, mask=mask, reduction=reduction)
+        return (loss * weights).mean()
+
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        td = tensordict.select(
+            *self.actor_in_keys, *self.value_exclusive_keys, strict=False
+        ).detach()
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            td = self.actor_network(td)
+        action = td.get(self.actor_network.out_keys[0])
+        with self._cached_detached_value_params.to_module(
+            self.value_network, preserve_module_state=False
+        ):
+            td = self.value_network(td)
+        penalty = (action / self.max_action).pow(2).mean()
+        loss = -td.get(self.tensor_keys.state_action_value).mean() + self.action_l2 * penalty
+        return loss, {"loss_action_l2": penalty.detach()}
+
+
+def make_loss(cfg: DictConfig, actor, critic, max_action: float):
+    """``HERDDPGLoss`` with ``γ`` of the env preset, and its ``SoftUpdate`` (polyak)."""
+    loss = HERDDPGLoss(actor, critic, action_l2=cfg.optim.action_l2, max_action=max_action)
+    loss.make_value_estimator(gamma=cfg.env.gamma)
+    return loss, SoftUpdate(loss, eps=cfg.optim.polyak)
+
+
+def make_optimizers(cfg: DictConfig, actor, critic):
+    """Adam on the actor's and the critic's parameters (the normaliser buffers are not trained)."""
+    return (
+        torch.optim.Adam(actor.parameters(), lr=cfg.optim.actor_lr),
+        torch.optim.Adam(critic.parameters(), lr=cfg.optim.critic_lr),
+    )
+
+
+# ====================================================================
+# Bookkeeping, logging, checkpoints
+# ---------------------------------
+
+
+@dataclasses.dataclass
+class Progress:
+    """Where the run is (saved in every checkpoint) and the sums of the epoch so far."""
+
+    epoch: int = 0  # completed epochs
+    cycle: int = 0  # completed cycles of the current epoch
+    env_steps: int = 0
+    episodes: int = 0
+    updates: int = 0
+    elapsed: float = 0.0  # wall time of the previous sessions, seconds
+    # energy E_traj of every episode collected so far that is still in the buffer
+    episode_energy: torch.Tensor = dataclasses.field(default_factory=lambda: torch.zeros(0))
+    epoch_sums: dict = dataclasses.field(default_factory=dict)
+
+    def state_dict(self) -> dict:
+        """Plain values (sums as floats), loadable on any device with ``Progress(**state)``."""
+        state = dataclasses.asdict(self)
+        state["epoch_sums"] = {
+            key: (float(total), count) for key, (total, count) in self.epoch_sums.items()
+        }
+        return state
+
+    def add(self, **values: float | torch.Tensor) -> None:
+        """Adds to the epoch's sums; tensors stay tensors (no device sync per update)."""
+        for key, value in values.items():
+            if isinstance(value, torch.Tensor):
+                value = value.detach()
+            total, count = self.epoch_sums.get(key, (0.0, 0))
+            self.epoch_sums[key] = (total + value, count + 1)
+
+    def means(self) -> dict[str, float]:
+        return {key: float(total) / count for key, (total, count) in self.epoch_sums.items()}
+
+    def add_episodes(self, episodes: TensorDictBase, buffer_episodes: int) -> None:
+        """Counters, train success and buffer energies from ``[E·T]`` new frames.
+
+        The buffer is a FIFO of whole episodes of ``T`` steps, so it holds the last
+        ``buffer_episodes = buffer_size // T`` of them.
+        """
+        done = episodes["next", "done"].reshape(-1)
+        self.env_steps += done.numel()
+        self.episodes += int(done.sum())
+        self.add(train_success=episodes["next", "is_success"].reshape(-1)[done].mean())
+        energy = episodes["next", "trajectory_energy"].reshape(-1)[done]
+        self.episode_energy = torch.cat([self.episode_energy, energy])[-buffer_episodes:]
+
+
+def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None) -> Logger:
+    """A TorchRL logger writing under ``run_dir`` (CSV: ``run_dir/scalars/<name>.csv``)."""
+    backend = cfg.logger.backend
+    module = {"tensorboard": "tensorboard", "wandb": "wandb"}.get(backend)
+    if module is not None:
+        try:
+            __import__(module)
+        except ImportError as err:
+            raise RuntimeError(
+                f"logger={backend} needs the {module} package: pip install {module}"
+            ) from err
+    if state is not None:
+        state = {**state, "log_dir": str(run_dir.parent.absolute()), "exp_name": run_dir.name}
+    kwargs = {}
+    if backend == "wandb":
+        kwargs["wandb_kwargs"] = dict(
+            offline=cfg.logger.offline,
+            project=cfg.logger.project,
+            config=OmegaConf.to_container(cfg, resolve=True),
+        )
+    return get_logger(
+        backend,
+        logger_name=str(run_dir.parent.absolute()),
+        experiment_name=run_dir.name,
+        state_dict=state,
+        **kwargs,
+    )
+
+
+def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
+    """The run directory and, with ``resume=PATH``, its checkpoint, checked against ``cfg``.
+
+    Raises before any work when ``resume`` has no checkpoint or a different config, and when a
+    fresh run would overwrite one.
+    """
+    if cfg.resume is None:
+        run_dir = Path(cfg.run_dir)
+        if (run_dir / CHECKPOINT).exists():
+            raise FileExistsError(
+                f"run_dir={run_dir} already holds a checkpoint: pass resume={run_dir} to continue "
+                "it, or choose another run_dir."
+            )
+        if run_dir.is_dir() and any(run_dir.iterdir()):
+            raise FileExistsError(
+                f"run_dir={run_dir} is not empty but holds no {CHECKPOINT} (a run that stopped "
+                "before its first epoch ended): delete it or choose another run_dir."
+            )
+        run_dir.mkdir(parents=True, exist_ok=True)
+        OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+        return run_dir, None
+    run_dir = Path(cfg.resume)
+    if not (run_dir / CHECKPOINT).is_file():
+        what = "does not exist" if not run_dir.exists() else f"has no {CHECKPOINT}"
+        raise FileNotFoundError(f"resume={run_dir} {what}: pass the run_dir of an earlier run.")
+    checkpoint = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
+    done = checkpoint["progress"]["epoch"]
+    if done >= cfg.epochs:
+        raise ValueError(
+            f"resume={run_dir}: the run has finished its {done} epochs; pass epochs=N > {done} "
+            "to extend it."
+        )
+    saved, now = checkpoint["config"], OmegaConf.to_container(cfg, resolve=True)
+    diff = [
+        f"{key}: {saved_value!r} (checkpoint) != {now_value!r} (now)"
+        for key, saved_value, now_value in _flat_diff(saved, now)
+        if key.split(".")[0] not in RESUMABLE_KEYS
+    ]
+    if diff:
+        raise ValueError(
+            f"resume={run_dir}: the config does not match the checkpoint's "
+            f"({run_dir / 'config.yaml'}); "
+            f"only {', '.join(RESUMABLE_KEYS)} may change:\n  " + "\n  ".join(diff)
+        )
+    return run_dir, checkpoint
+
+
+def _flat_diff(a: dict, b: dict, prefix: str = ""):
+    for key in sorted(set(a) | set(b)):
+        x, y = a.get(key), b.get(key)
+        if isinstance(x, dict) and isinstance(y, dict):
+            yield from _flat_diff(x, y, f"{prefix}{key}.")
+        elif x != y:
+            yield f"{prefix}{key}", x, y
+
+
+def save_checkpoint(
+    run_dir: Path, cfg: DictConfig, progress: Progress, loss, optimizers, rb, logger
+) -> None:
+    """Learner, optimisers (normaliser stats are loss buffers), buffer, RNG states, counters.
+
+    The buffer goes to ``buffer-<cycles>`` and ``checkpoint.pt`` is replaced atomically once it
+    is complete, so a crash while saving leaves the previous checkpoint usable.
+    """
+    buffer_dir = f"buffer-{progress.epoch * cfg.cycles + progress.cycle:07d}"
+    if not (run_dir / buffer_dir).exists():  # else: that very state is already saved
+        rb.dumps(run_dir / f"{buffer_dir}.tmp")
+        os.replace(run_dir / f"{buffer_dir}.tmp", run_dir / buffer_dir)
+    state = dict(
+        config=OmegaConf.to_container(cfg, resolve=True),
+        buffer_dir=buffer_dir,
+        progress=progress.state_dict(),
+        loss=loss.state_dict(),
+        optimizers=[optimizer.state_dict() for optimizer in optimizers],
+        logger=logger.state_dict(),
+        rng=dict(
+            torch=torch.get_rng_state(),
+            numpy=np.random.get_state(),
+            python=random.getstate(),
+            cuda=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+        ),
+    )
+    torch.save(state, run_dir / f"{CHECKPOINT}.tmp")
+    os.replace(run_dir / f"{CHECKPOINT}.tmp", run_dir / CHECKPOINT)
+    for old in run_dir.glob("buffer-*"):
+        if old.name != buffer_dir:
+            shutil.rmtree(old)
+
+
+def load_checkpoint(run_dir: Path, checkpoint: dict, loss, optimizers, rb) -> Progress:
+    """Restores what :func:`save_checkpoint` wrote; returns the progress to continue from."""
+    loss.load_state_dict(checkpoint["loss"])
+    for optimizer, state in zip(optimizers, checkpoint["optimizers"], strict=True):
+        optimizer.load_state_dict(state)
+    rb.loads(run_dir / checkpoint["buffer_dir"])
+    rng = checkpoint["rng"]
+    torch.set_rng_state(rng["torch"])
+    np.random.set_state(rng["numpy"])
+    random.setstate(rng["python"])
+    if rng["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
+    return Progress(**checkpoint["progress"])
+
+
+class GracefulInterrupt:
+    """Ctrl-C (SIGINT) or SIGTERM asks the run to stop at the end of the current cycle.
+
+    The loop then checkpoints and exits, so a resumed run continues with nothing lost or
+    repeated. A second Ctrl-C aborts at once (without a checkpoint). Collector workers are
+    started under :meth:`ignored` so that the terminal's Ctrl-C does not kill them mid-batch.
+    """
+
+    def __init__(self):
+        self.requested = False
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(
+            f"\n{signal.Signals(signum).name}: stopping after this cycle and checkpointing "
+            "(Ctrl-C again to abort without a checkpoint).",
+            flush=True,
+        )
+
+    @contextmanager
+    def ignored(self):
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+    def install(self) -> None:
+        signal.signal(signal.SIGINT, self._handler)
+        signal.signal(signal.SIGTERM, self._handler)
