@@ -1,0 +1,441 @@
+"""recipes/ddpg_her_ebp.py: it learns, it resumes exactly, it refuses bad input clearly.
+
+The end-to-end tests run the recipe as users do (a subprocess with Hydra overrides) on short
+schedules; the unit tests check the pieces the recipe adds to TorchRL (utils.py).
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "ddpg_her_ebp.py"
+PLOT = ROOT / "recipes" / "plot.py"
+# a short schedule: 3 cycles of 2 episodes and 5 updates per epoch, 2 test episodes
+TINY = ["cycles=3", "batches=5", "eval_episodes=2", "buffer_size=5000"]
+
+
+def run(
+    *overrides: str, env: dict | None = None, timeout: float = 600
+) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(RECIPE), *overrides],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def scalar(run_dir: Path, name: str) -> list[tuple[int, float]]:
+    with (run_dir / "scalars" / f"{name}.csv").open() as f:
+        return [(int(float(step)), float(value)) for step, value in csv.reader(f)]
+
+
+def checkpoint(run_dir: Path) -> dict:
+    return torch.load(run_dir / "checkpoint.pt", weights_only=False)
+
+
+@pytest.fixture(scope="module")
+def utils():
+    """recipes/utils.py, imported under a name of its own."""
+    spec = importlib.util.spec_from_file_location(
+        "ddpg_her_ebp_utils", ROOT / "recipes" / "utils.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their annotations through it
+    spec.loader.exec_module(module)
+    return module
+
+
+def compose(*overrides: str):
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        return hydra_compose("config", overrides=list(overrides))
+
+
+# ---- end to end ---------------------------------------------------------------------------
+
+
+def test_fetch_reach_learns_with_ebp(tmp_path):
+    """FetchReach-v4, EBP, one worker: test success >= 0.9 within 4 epochs of 10 cycles."""
+    run_dir = tmp_path / "reach"
+    out = run(
+        "env=fetch_reach",
+        "sampler=ebp",
+        "seed=1",
+        "epochs=4",
+        "cycles=10",
+        "buffer_size=20000",
+        f"run_dir={run_dir}",
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    success = scalar(run_dir, "test/success")
+    assert [step for step, _ in success] == [
+        1000,
+        2000,
+        3000,
+        4000,
+    ]  # 10 cycles x 2 episodes x 50 steps
+    assert max(value for _, value in success) >= 0.9, success
+    assert scalar(run_dir, "buffer/transitions")[-1] == (4000, 4000.0)
+    plot = subprocess.run(
+        [sys.executable, str(PLOT), str(run_dir), "-o", str(tmp_path / "c.png")],
+        capture_output=True,
+        text=True,
+    )
+    assert plot.returncode == 0 and (tmp_path / "c.png").stat().st_size > 0, plot.stderr
+
+
+@pytest.mark.parametrize("sampler", ["ebp", "per"])
+def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler):
+    """Ctrl-C mid-epoch checkpoints at the end of the cycle; resume=PATH then continues so
+    exactly that every logged value equals the one of a run that was never stopped (the same
+    episodes, updates and RNG draws: no transition lost or repeated)."""
+    args = ["env=fetch_reach", f"sampler={sampler}", "epochs=2", *TINY]
+    whole = tmp_path / "whole"
+    assert run(*args, f"run_dir={whole}").returncode == 0
+
+    stopped = tmp_path / "stopped"
+    proc = subprocess.Popen(
+        [sys.executable, str(RECIPE), *args, f"run_dir={stopped}"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    seen = ""
+    while "| 1/6" not in seen:  # the first cycle is done: the loop is running
+        chunk = proc.stdout.read(1)
+        assert chunk, f"the run ended before its first cycle: {seen[-2000:]}"
+        seen += chunk
+    proc.send_signal(signal.SIGINT)
+    rest = proc.communicate(timeout=300)[0]
+    assert proc.returncode == 130, rest[-2000:]
+    assert f"continue with resume={stopped}" in rest
+    state = checkpoint(stopped)["progress"]
+    assert (state["epoch"], state["cycle"]) < (2, 0) and state["env_steps"] == 100 * (
+        3 * state["epoch"] + state["cycle"]
+    )
+
+    resumed = run(*args, f"resume={stopped}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    for name in (
+        "test/success",
+        "train/loss_critic",
+        "train/loss_actor",
+        "train/q_mean",
+        "buffer/energy_mean",
+        "buffer/transitions",
+        "progress/env_steps",
+        "progress/updates",
+    ):
+        assert scalar(stopped, name) == scalar(whole, name), name
+    assert checkpoint(stopped)["progress"]["env_steps"] == 600
+
+
+def test_resume_refuses_bad_paths_and_configs(tmp_path):
+    run_dir = tmp_path / "run"
+    assert run("env=fetch_reach", "epochs=1", *TINY, f"run_dir={run_dir}").returncode == 0
+
+    missing = run(f"resume={tmp_path / 'nowhere'}")
+    assert missing.returncode != 0 and "does not exist" in missing.stderr
+
+    changed = run("env=fetch_push", "epochs=2", *TINY, f"resume={run_dir}")
+    assert changed.returncode != 0
+    assert (
+        "does not match" in changed.stderr
+        and "env.id: 'FetchReach-v4' (checkpoint)" in changed.stderr
+    )
+
+    finished = run("env=fetch_reach", "epochs=1", *TINY, f"resume={run_dir}")
+    assert finished.returncode != 0 and "has finished its 1 epochs" in finished.stderr
+
+    again = run("env=fetch_reach", "epochs=1", *TINY, f"run_dir={run_dir}")
+    assert again.returncode != 0 and "already holds a checkpoint" in again.stderr
+    assert not list(run_dir.glob("*.tmp"))
+
+
+@pytest.mark.parametrize(
+    "overrides, env, message",
+    [
+        (["env=fetch_jump"], None, "Available options in 'env'"),
+        (
+            ["env=fetch_reach", "env.id=HandManipulateEggFull-v1"],
+            None,
+            "7-dim goals but the preset expects env.goal_dim=3",
+        ),
+        (["env=fetch_reach", "env.id=FetchJump-v4"], None, "env.id='FetchJump-v4'"),
+        (
+            ["env=hand_block", "env.reward.distance_threshold=0.5"],
+            None,
+            "disagrees with HandManipulateBlockFull-v1",
+        ),
+        (["env=fetch_reach"], {"MUJOCO_GL": "no-such-backend"}, "unset MUJOCO_GL"),
+        (["logger=wandb"], None, "pip install wandb"),
+    ],
+    ids=[
+        "unknown-preset",
+        "goal-shape",
+        "unknown-id",
+        "wrong-reward",
+        "gl-backend",
+        "missing-logger",
+    ],
+)
+def test_bad_input_fails_before_training_with_a_clear_message(tmp_path, overrides, env, message):
+    if overrides == ["logger=wandb"] and importlib.util.find_spec("wandb") is not None:
+        pytest.skip("wandb is installed")
+    out = run(*overrides, f"run_dir={tmp_path / 'run'}", env=env, timeout=300)
+    assert out.returncode != 0
+    assert message in out.stderr, out.stderr[-3000:]
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_unknown_preset_lists_the_presets(tmp_path):
+    out = run("env=fetch_jump", f"run_dir={tmp_path}")
+    for preset in (
+        "fetch_reach",
+        "fetch_push",
+        "fetch_pick_and_place",
+        "hand_block",
+        "hand_egg",
+        "hand_pen",
+    ):
+        assert preset in out.stderr
+
+
+def test_missing_mujoco_gets_an_install_hint(tmp_path):
+    """MuJoCo hidden from both torchrl and gymnasium-robotics, as when it is not installed."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text("import sys\nsys.modules['mujoco'] = None\n")
+    out = run("env=fetch_reach", f"run_dir={tmp_path / 'run'}", env={"PYTHONPATH": str(site)})
+    assert out.returncode != 0
+    assert "needs MuJoCo" in out.stderr and "pip install 'mujoco>=3.3,<3.4'" in out.stderr, (
+        out.stderr[-3000:]
+    )
+
+
+def test_help_shows_groups_and_keys():
+    out = run("--help", timeout=120)
+    assert out.returncode == 0
+    for text in (
+        "env: fetch_pick_and_place, fetch_push, fetch_reach",
+        "sampler: ebp, per, uniform",
+        "logger: csv, tensorboard, wandb",
+        "num_workers",
+        "buffer_size",
+        "resume",
+    ):
+        assert text in out.stdout
+
+
+@pytest.mark.parametrize("preset", ["fetch_pick_and_place", "hand_block", "hand_egg", "hand_pen"])
+def test_smoke_one_short_epoch(tmp_path, preset):
+    run_dir = tmp_path / preset
+    out = run(
+        f"env={preset}",
+        "epochs=1",
+        "cycles=1",
+        "batches=2",
+        "eval_episodes=1",
+        "buffer_size=2000",
+        f"run_dir={run_dir}",
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    horizon = OmegaConf.load(run_dir / "config.yaml").env.horizon
+    assert scalar(run_dir, "progress/env_steps") == [(2 * horizon, 2.0 * horizon)]
+    assert 0.0 <= scalar(run_dir, "test/success")[0][1] <= 1.0
+
+
+def test_two_workers(tmp_path):
+    run_dir = tmp_path / "two"
+    out = run("env=fetch_reach", "epochs=1", *TINY, "collector.num_workers=2", f"run_dir={run_dir}")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert scalar(run_dir, "progress/env_steps") == [
+        (600, 600.0)
+    ]  # 3 cycles x 2 workers x 2 episodes x 50
+
+
+# ---- the pieces ---------------------------------------------------------------------------
+
+
+@pytest.fixture
+def agent(utils):
+    cfg = compose("env=fetch_reach")
+    env = utils.env_maker(cfg.env)()
+    actor, critic, policy, normalizers = utils.make_agent(cfg, env, torch.device("cpu"))
+    loss, updater = utils.make_loss(cfg, actor, critic, 1.0)
+    batch = env.rollout(50, policy, break_when_any_done=False)
+    env.close()
+    return cfg, actor, critic, normalizers, loss, updater, batch
+
+
+def test_critic_target_is_clipped_to_the_return_range(agent):
+    cfg, *_, loss, _, batch = agent
+    batch = batch.clone()
+    target = loss.value_estimator.value_estimate(
+        batch.clone(), target_params=loss._cached_target_params
+    )
+    assert target.min() >= -1 / (1 - cfg.env.gamma) and target.max() <= 0
+    batch["next", "reward"] = torch.full_like(batch["next", "reward"], 10.0)
+    assert (
+        loss.value_estimator.value_estimate(batch, target_params=loss._cached_target_params).max()
+        == 0
+    )
+    batch["next", "reward"] = torch.full_like(batch["next", "reward"], -1e4)
+    assert (
+        loss.value_estimator.value_estimate(batch, target_params=loss._cached_target_params).min()
+        == -50
+    )
+
+
+def test_actor_loss_adds_the_action_penalty(agent):
+    _, actor, critic, *_, loss, _, batch = agent
+    out = loss(batch.clone())
+    with torch.no_grad():
+        td = actor(batch.select("observation", "desired_goal").clone())
+        q = critic(td)["state_action_value"]
+        expected = -q.mean() + (td["action"] ** 2).mean()
+    torch.testing.assert_close(out["loss_actor"].detach(), expected)
+    torch.testing.assert_close(out["loss_action_l2"], (td["action"] ** 2).mean())
+
+
+def test_importance_weights_weight_the_critic_only(agent):
+    *_, loss, _, batch = agent
+    plain = loss(batch.clone())
+    weighted = batch.clone()
+    weighted["priority_weight"] = torch.full((batch.numel(),), 0.5)
+    out = loss(weighted)
+    torch.testing.assert_close(out["loss_value"], 0.5 * plain["loss_value"])
+    torch.testing.assert_close(out["loss_actor"], plain["loss_actor"])
+
+
+def test_targets_share_the_normaliser_statistics_and_soft_update_the_weights(agent):
+    _, actor, _, normalizers, loss, updater, batch = agent
+    obs_normalizer, _ = normalizers
+    obs_normalizer.update(batch["observation"] * 3 + 1)
+    target_mean = loss.target_actor_network_params["module", "0", "module", "mean"]
+    assert target_mean.data_ptr() == obs_normalizer.mean.data_ptr()
+    assert torch.equal(
+        loss.target_value_network_params["module", "0", "module", "std"], obs_normalizer.std
+    )
+    weight = next(actor.parameters())
+    target = loss.target_actor_network_params["module", "2", "module", "0", "weight"]
+    before = target.clone()
+    with torch.no_grad():
+        weight.add_(1.0)
+    updater.step()
+    torch.testing.assert_close(target, 0.95 * before + 0.05 * weight)
+
+
+def test_exploration_adds_noise_then_random_actions(utils):
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    cfg = compose("env=fetch_reach")
+    env = utils.env_maker(cfg.env)()
+    actor, _, policy, _ = utils.make_agent(cfg, env, torch.device("cpu"))
+    td = env.reset().expand(20000).clone()
+    env.close()
+    _, gaussian, random_action = policy
+    with torch.no_grad():
+        greedy = actor(td.clone())
+        with set_exploration_type(ExplorationType.RANDOM):
+            noisy = gaussian(greedy.clone())
+            explored = random_action(noisy.clone())
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            deterministic = policy(td.clone())
+    assert torch.equal(deterministic["action"], greedy["action"])  # tests explore nothing
+    noise = (noisy["action"] - greedy["action"])[(greedy["action"].abs() < 0.3).all(-1)]
+    assert abs(noise.std().item() - 0.2) < 0.01  # N(0, 0.2 max_u), max_u = 1
+    replaced = (explored["action"] != noisy["action"]).any(-1)
+    assert abs(replaced.float().mean().item() - 0.3) < 0.02  # a uniform action with p = 0.3
+    assert (
+        explored["action"].abs().max() <= 1 and explored["action"][replaced].std() > 0.5
+    )  # U[-1, 1]: 0.58
+
+
+def test_normaliser_update_uses_relabeled_goals(utils):
+    """Goals of the stats: the real goal with prob 1 - ratio, else a future achieved goal."""
+    cfg = compose("env=fetch_reach", "her.ratio=0.8")
+    T, E = 50, 40
+    t = torch.arange(T).repeat(E)
+    achieved = torch.stack(
+        [t.float(), torch.zeros_like(t, dtype=torch.float), torch.zeros_like(t, dtype=torch.float)],
+        -1,
+    )
+    episodes = TensorDict(
+        {
+            "observation": torch.randn(E * T, 10),
+            "desired_goal": torch.full((E * T, 3), -100.0),
+            ("next", "achieved_goal"): achieved + torch.tensor([1.0, 0, 0]),
+            ("next", "done"): (t == T - 1).unsqueeze(-1),
+        },
+        [E * T],
+    )
+    obs_normalizer = utils.RunningNormalizer(10)
+
+    class Recorder:
+        def update(self, x):
+            self.goals = x
+
+    goals = Recorder()
+    torch.manual_seed(0)
+    utils.update_normalizers((obs_normalizer, goals), episodes, cfg)
+    real = (goals.goals[:, 0] == -100).float().mean()
+    assert abs(real - 0.2) < 0.03
+    assert obs_normalizer.count == 1 + E * T
+    # relabeled goals are achieved goals 1..T of the same episode: x in [1, 50]
+    x = goals.goals[goals.goals[:, 0] != -100, 0]
+    assert x.min() >= 1 and x.max() <= T
+
+
+def test_every_preset_composes_and_matches_the_energy_preset(utils):
+    from torchrl_ebp.presets import energy_preset
+
+    for name in utils.presets("env"):
+        cfg = compose(f"env={name}")
+        preset = energy_preset(cfg.env.id)
+        assert slice(*cfg.env.energy.pos) == preset["pos"]
+        assert (None if cfg.env.energy.quat is None else slice(*cfg.env.energy.quat)) == preset[
+            "quat"
+        ]
+        assert cfg.env.energy.clip_max == preset["clip_max"] and cfg.env.energy.dt == preset["dt"]
+        assert cfg.env.gamma == pytest.approx(1 - 1 / cfg.env.horizon)
+
+
+def test_running_normalizer_matches_the_baselines_normalizer():
+    from torchrl_ebp.normalizers import RunningNormalizer
+
+    norm = RunningNormalizer(3, eps=0.01, clip_range=5.0, clip_input=200.0)
+    x = torch.randn(1000, 3) * torch.tensor([2.0, 0.001, 50.0]) + torch.tensor([1.0, 0.0, 0.0])
+    x[0, 2] = 1e4  # clipped to 200 before it counts
+    assert torch.equal(norm(x), x.clamp(-200, 200).clamp(-5, 5))  # mean 0, std 1 before any update
+    norm.update(x[:600])
+    norm.update(x[600:])
+    clipped = x.double().clamp(-200, 200)
+    count = 1 + len(x)  # the baselines' count starts at 1
+    mean = clipped.sum(0) / count
+    std = (clipped.square().sum(0) / count - mean.square()).clamp_min(0.01**2).sqrt()
+    torch.testing.assert_close(norm.mean, mean.float())
+    torch.testing.assert_close(norm.std, std.float())
+    assert norm.std[1] == pytest.approx(0.01)  # the eps floor
+    expected = ((x.clamp(-200, 200) - mean.float()) / std.float()).clamp(-5, 5)
+    torch.testing.assert_close(norm(x), expected)
+    assert set(dict(norm.named_buffers())) == {"sum", "sumsq", "count", "mean", "std"}
+    assert not list(norm.parameters())
