@@ -306,6 +306,15 @@ def test_queued_writes_survive_a_failed_write(make_frames, reward_fn):
     assert set(_traj(rb.sample(500)).tolist()) == {0, 1, 2}
 
 
+def test_trajectory_index_records_queued_writes(make_frames, reward_fn):
+    sampler = EnergyPrioritizedSampler(reward_fn)
+    rb = _rb(sampler)
+    assert sampler.trajectory_index is None
+    rb.extend(make_frames([[3, 4]]))
+    rb.extend(make_frames([[2]], first_id=2))
+    assert sampler.trajectory_index.sampleable().numel() == 3
+
+
 def test_oversized_extend_after_queued_writes(make_frames, reward_fn):
     rb = _rb(EnergyPrioritizedSampler(reward_fn), capacity=12)
     rb.extend(make_frames([[3]], first_id=10).exclude(("collector", "traj_ids")))

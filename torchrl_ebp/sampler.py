@@ -467,7 +467,8 @@ class _Hindsight:
     @property
     def trajectory_index(self) -> TrajectoryIndex | None:
         """The slot ↔ trajectory bookkeeping (read-only use, e.g. :mod:`torchrl_ebp.analysis`);
-        ``None`` before the first write."""
+        ``None`` before the first write. Queued writes are recorded first."""
+        self._flush()
         return self._index
 
     # ---- checkpointing ----------------------------------------------------------------------
