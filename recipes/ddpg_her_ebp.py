@@ -16,6 +16,7 @@ import sys
 import time
 
 import hydra
+import torch
 import tqdm
 from hydra.utils import instantiate
 from omegaconf import DictConfig
@@ -47,6 +48,7 @@ def main(cfg: DictConfig) -> None:
     # ---- run directory, device, seeds: every input error is raised here, before any work
     run_dir, checkpoint = prepare_run_dir(cfg)
     device = resolve_device(cfg.device)
+    torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
 
     # ---- env (checked against its preset), agent, loss, optimisers, replay buffer

@@ -66,7 +66,7 @@ from torchrl_ebp.transforms import TrajectoryEnergy
 CONFIG_DIR = Path(__file__).parent / "config"
 CHECKPOINT = "checkpoint.pt"
 # Keys a resumed run may change; everything else must match the checkpoint's config.
-RESUMABLE_KEYS = ("resume", "run_dir", "epochs", "device")
+RESUMABLE_KEYS = ("resume", "run_dir", "epochs", "device", "threads")
 
 
 def presets(group: str) -> list[str]:
@@ -87,6 +87,7 @@ def resolve_device(device: str) -> torch.device:
 
 
 def seed_everything(seed: int) -> None:
+    """Seeds Python's, NumPy's and torch's global RNGs (the envs are seeded per cycle)."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
@@ -245,6 +246,7 @@ def make_collector(
         [make] * cfg.collector.num_workers,
         policy,
         cat_results=-1,
+        num_threads=cfg.threads,  # of this process; each worker gets one
         weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
         **kwargs,
     )
@@ -651,10 +653,10 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
                 f"run_dir={run_dir} already holds a checkpoint: pass resume={run_dir} to continue "
                 "it, or choose another run_dir."
             )
-        if run_dir.is_dir() and any(run_dir.iterdir()):
+        if (run_dir / "config.yaml").exists():
             raise FileExistsError(
-                f"run_dir={run_dir} is not empty but holds no {CHECKPOINT} (a run that stopped "
-                "before its first epoch ended): delete it or choose another run_dir."
+                f"run_dir={run_dir} holds the config.yaml of a run that stopped before its first "
+                "checkpoint: delete the directory or choose another run_dir."
             )
         run_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
@@ -682,6 +684,7 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
             f"({run_dir / 'config.yaml'}); "
             f"only {', '.join(RESUMABLE_KEYS)} may change:\n  " + "\n  ".join(diff)
         )
+    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)  # e.g. with more epochs
     return run_dir, checkpoint
 
 
