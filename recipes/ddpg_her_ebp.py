@@ -148,7 +148,7 @@ def main(cfg: DictConfig) -> None:
             test = next(test_batches)  # [workers * eval_episodes * T]
             check_episodes(test, workers * cfg.eval_episodes)
             test_success = (
-                test["next", "is_success"][test["next", "done"].squeeze(-1)].mean().item()
+                test["next", "is_success"][test["next", "done"].squeeze(-1)].double().mean().item()
             )
             means = progress.means()
             energy = progress.episode_energy

@@ -606,7 +606,7 @@ class Progress:
         done = episodes["next", "done"].reshape(-1)
         self.env_steps += done.numel()
         self.episodes += int(done.sum())
-        self.add(train_success=episodes["next", "is_success"].reshape(-1)[done].mean())
+        self.add(train_success=episodes["next", "is_success"].reshape(-1)[done].double().mean())
         energy = episodes["next", "trajectory_energy"].reshape(-1)[done]
         self.episode_energy = torch.cat([self.episode_energy, energy])[-buffer_episodes:]
 

@@ -91,7 +91,7 @@ def test_fetch_reach_learns_with_ebp(tmp_path):
         3000,
         4000,
     ]  # 10 cycles x 2 episodes x 50 steps
-    assert max(value for _, value in success) >= 0.9, success
+    assert max(value for _, value in success) >= 0.9, success  # 9 of 10 episodes
     assert scalar(run_dir, "buffer/transitions")[-1] == (4000, 4000.0)
     plot = subprocess.run(
         [sys.executable, str(PLOT), str(run_dir), "-o", str(tmp_path / "c.png")],
@@ -187,6 +187,7 @@ def test_resume_refuses_bad_paths_and_configs(tmp_path):
         ),
         (["env=fetch_reach"], {"MUJOCO_GL": "no-such-backend"}, "unset MUJOCO_GL"),
         (["logger=wandb"], None, "pip install wandb"),
+        (["device=cuda"], None, "no CUDA device is available"),
     ],
     ids=[
         "unknown-preset",
@@ -195,11 +196,14 @@ def test_resume_refuses_bad_paths_and_configs(tmp_path):
         "wrong-reward",
         "gl-backend",
         "missing-logger",
+        "no-cuda",
     ],
 )
 def test_bad_input_fails_before_training_with_a_clear_message(tmp_path, overrides, env, message):
     if overrides == ["logger=wandb"] and importlib.util.find_spec("wandb") is not None:
         pytest.skip("wandb is installed")
+    if overrides == ["device=cuda"] and torch.cuda.is_available():
+        pytest.skip("a GPU is present")
     out = run(*overrides, f"run_dir={tmp_path / 'run'}", env=env, timeout=300)
     assert out.returncode != 0
     assert message in out.stderr, out.stderr[-3000:]

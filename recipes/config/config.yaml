@@ -68,7 +68,8 @@ hydra:
 
       Each env preset carries the env id, T (horizon), gamma = 1 - 1/T, the goal size, the
       reward function and the energy preset (E_max = energy.clip_max). Every key below can be
-      overridden with key=value. Ctrl-C stops after the current cycle and checkpoints.
+      overridden with key=value; recipes/config/ has them with comments. Ctrl-C (or SIGTERM)
+      stops after the current cycle and checkpoints; resume=RUN_DIR continues exactly.
     footer: |
       Hydra flags (--cfg job, --multirun, ...): python recipes/ddpg_her_ebp.py --hydra-help
     template: |
