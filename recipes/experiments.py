@@ -1,0 +1,217 @@
+"""Run the paper's comparison (HER vs HER+EBP vs HER+PER) as resumable background jobs.
+
+    python recipes/experiments.py --env fetch_push --arms uniform ebp per --seeds 1 2 3 --epochs 30
+    python recipes/experiments.py --export        # only copy the logs of every run to results/
+
+Each job is ``ddpg_her_ebp.py env=<env> sampler=<arm> seed=<k> epochs=<n>`` with its
+checkpoints in ``runs/<env>/<arm>/seed<k>`` (not committed). At most ``--parallel`` jobs run at
+once (2 on a 2-core machine, each with one torch thread). Running this again resumes every
+unfinished job from its checkpoint (``resume=``), skips finished ones and restarts a job that
+died before its first checkpoint, so nothing is lost when a session ends mid-run. Ctrl-C (or
+SIGTERM) forwards Ctrl-C to the jobs, which checkpoint and stop.
+
+After every job, and with ``--export``, the committed part of each run goes to
+``results/<env>/<arm>/seed<k>/``: the CSV logs (``scalars/``), ``config.yaml`` and
+``summary.json`` (status ``finished`` / ``partial`` / ``crashed``, epochs done, last and best
+test success, env steps, wall time, the commands that ran). ``recipes/report.py`` reads only
+those.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RECIPE = ROOT / "recipes" / "ddpg_her_ebp.py"
+
+
+@dataclass
+class Job:
+    env: str
+    arm: str
+    seed: int
+    epochs: int
+    overrides: list[str] = field(default_factory=list)
+    runs: Path = ROOT / "runs"
+    results: Path = ROOT / "results"
+
+    @property
+    def name(self) -> str:
+        return f"{self.env}/{self.arm}/seed{self.seed}"
+
+    @property
+    def run_dir(self) -> Path:
+        return self.runs / self.name
+
+    @property
+    def result_dir(self) -> Path:
+        return self.results / self.name
+
+    def args(self) -> list[str]:
+        return [
+            f"env={self.env}",
+            f"sampler={self.arm}",
+            f"seed={self.seed}",
+            f"epochs={self.epochs}",
+            f"run_dir={_short(self.run_dir)}",
+            *self.overrides,
+        ]
+
+
+def _short(path: Path) -> str:
+    """``path`` relative to the repository when inside it (so commands read as typed)."""
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
+def last_value(run_dir: Path, metric: str) -> float | None:
+    path = run_dir / "scalars" / f"{metric}.csv"
+    if not path.is_file():
+        return None
+    rows = list(csv.reader(path.open()))
+    return float(rows[-1][1]) if rows else None
+
+
+def epochs_done(run_dir: Path) -> int:
+    """Epochs of the last checkpoint (0 without one); the checkpoint's own counter."""
+    if not (run_dir / "checkpoint.pt").is_file():
+        return 0
+    import torch  # only here: the runner itself needs no torch
+
+    checkpoint = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
+    return int(checkpoint["progress"]["epoch"])
+
+
+def command_for(job: Job) -> list[str]:
+    """The recipe command that continues ``job`` from where its run_dir stands."""
+    base = [sys.executable, str(RECIPE), *job.args()]
+    if (job.run_dir / "checkpoint.pt").is_file():
+        return [*base, f"resume={_short(job.run_dir)}"]
+    if job.run_dir.exists():  # died before its first checkpoint: nothing to resume
+        shutil.rmtree(job.run_dir)
+    return base
+
+
+def export(job: Job, status: str, command: list[str] | None = None) -> None:
+    """Copies the committed part of ``job``'s run to ``results/`` and writes its summary."""
+    if not (job.run_dir / "config.yaml").is_file():
+        return
+    out = job.result_dir
+    if (job.run_dir / "scalars").is_dir():
+        shutil.copytree(job.run_dir / "scalars", out / "scalars", dirs_exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(job.run_dir / "config.yaml", out / "config.yaml")
+    summary_path = out / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"commands": []}
+    if command is not None:
+        summary["commands"].append(" ".join(["python", _short(RECIPE), *command[2:]]))
+    success = []
+    if (out / "scalars" / "test" / "success.csv").is_file():
+        success = [
+            float(v) for _, v in csv.reader((out / "scalars" / "test" / "success.csv").open())
+        ]
+    done = epochs_done(job.run_dir)
+    summary.update(
+        env=job.env,
+        arm=job.arm,
+        seed=job.seed,
+        epochs_planned=job.epochs,
+        epochs_done=done,
+        status=status if status == "crashed" else ("finished" if done >= job.epochs else "partial"),
+        test_success_last=success[-1] if success else None,
+        test_success_best=max(success) if success else None,
+        env_steps=last_value(out, "progress/env_steps"),
+        wall_s=last_value(out, "time/wall"),
+        exported=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    )
+    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def run(jobs: list[Job], parallel: int) -> int:
+    todo = [job for job in jobs if epochs_done(job.run_dir) < job.epochs]
+    for job in jobs:
+        if job not in todo:
+            print(f"finished: {job.name}")
+            export(job, "finished")
+    running: dict[str, tuple[Job, subprocess.Popen, list[str]]] = {}
+    stopping = False
+
+    def stop(signum, frame):
+        nonlocal stopping
+        stopping = True
+        for _, process, _ in running.values():
+            process.send_signal(signal.SIGINT)  # the recipe checkpoints on Ctrl-C
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    failures = 0
+    while (todo and not stopping) or running:
+        while todo and not stopping and len(running) < parallel:
+            job = todo.pop(0)
+            command = command_for(job)
+            job.run_dir.parent.mkdir(parents=True, exist_ok=True)
+            log = (job.run_dir.parent / f"{job.run_dir.name}.log").open("a")
+            print(f"start:    {job.name} ({'resume' if 'resume=' in command[-1] else 'fresh'})")
+            process = subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+            running[job.name] = (job, process, command)
+        time.sleep(5)
+        for name, (job, process, command) in list(running.items()):
+            rc = process.poll()
+            if rc is None:
+                continue
+            del running[name]
+            status = "crashed" if rc not in (0, 130) else "ok"
+            failures += status == "crashed"
+            export(job, status, command)
+            print(
+                f"{'crashed' if status == 'crashed' else 'stopped'}:  {name} (exit {rc}, "
+                f"{epochs_done(job.run_dir)}/{job.epochs} epochs; log {job.run_dir}.log)"
+            )
+    return 1 if failures else 0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--env", nargs="+", default=["fetch_push"], help="env presets")
+    parser.add_argument("--arms", nargs="+", default=["uniform", "ebp", "per"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--parallel", type=int, default=2)
+    parser.add_argument("--export", action="store_true", help="only export every run in --runs")
+    parser.add_argument(
+        "--runs", type=Path, default=ROOT / "runs", help="checkpoints (not committed)"
+    )
+    parser.add_argument("--results", type=Path, default=ROOT / "results", help="committed logs")
+    parser.add_argument("overrides", nargs="*", help="extra recipe overrides, key=value")
+    args = parser.parse_args()
+    if args.export:
+        from omegaconf import OmegaConf
+
+        for config in sorted(args.runs.glob("*/*/seed*/config.yaml")):
+            env, arm, seed = config.parent.relative_to(args.runs).parts
+            epochs = int(OmegaConf.load(config).epochs)
+            seed = int(seed.removeprefix("seed"))
+            export(Job(env, arm, seed, epochs, runs=args.runs, results=args.results), "ok")
+            print(f"exported: {env}/{arm}/{seed}")
+        return
+    jobs = [
+        Job(env, arm, seed, args.epochs, args.overrides, args.runs.absolute(), args.results)
+        for env in args.env
+        for seed in args.seeds
+        for arm in args.arms
+    ]
+    sys.exit(run(jobs, args.parallel))
+
+
+if __name__ == "__main__":
+    main()

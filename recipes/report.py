@@ -1,0 +1,146 @@
+"""Curves and tables of the HER / HER+EBP / HER+PER comparison, from the committed logs alone.
+
+    python recipes/report.py [results] [-o results]
+
+Reads ``results/<env>/<arm>/seed<k>/`` (written by ``recipes/experiments.py``) and writes,
+per env, ``<env>/curves.png`` (test success against env steps, mean ± std over seeds) and
+``<env>/report.md``, and prints the tables:
+
+- final success (at the last epoch every seed of the env reached) and best success;
+- success at equal env steps (the last env-step count every run of the env reached);
+- sample efficiency (the paper's measure): env steps uniform HER needs to reach its final
+  success, divided by the env steps the arm needs to reach it (on the mean curves);
+- wall time per epoch and its ratio to uniform HER (the paper's Table 2);
+- Pearson r of trajectory energy vs mean |TD error| where runs logged ``analysis/energy_td_r``.
+
+Every seed that ran is in the means; runs that are partial or crashed are marked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from plot import read_scalar  # noqa: E402
+
+ARMS = ("uniform", "ebp", "per")
+LABELS = {"uniform": "HER", "ebp": "HER+EBP", "per": "HER+PER"}
+
+
+def load_runs(env_dir: Path) -> dict[str, list[dict]]:
+    """``{arm: [run]}``; a run holds its summary, success curve and per-epoch wall times."""
+    runs: dict[str, list[dict]] = {}
+    for seed_dir in sorted(env_dir.glob("*/seed*")):
+        if not (seed_dir / "scalars" / "test" / "success.csv").is_file():
+            continue
+        steps, success = read_scalar(seed_dir, "test/success")
+        _, wall = read_scalar(seed_dir, "time/wall")
+        summary_path = seed_dir / "summary.json"
+        summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+        run = {
+            "seed": seed_dir.name,
+            "status": summary.get("status", "unknown"),
+            "steps": steps,
+            "success": success,
+            "epoch_s": np.diff(wall, prepend=0.0),
+        }
+        try:
+            run["energy_td_r"] = read_scalar(seed_dir, "analysis/energy_td_r")
+        except FileNotFoundError:
+            pass
+        runs.setdefault(seed_dir.parent.name, []).append(run)
+    return runs
+
+
+def mean_curve(runs: list[dict], last_step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    grid = runs[0]["steps"][runs[0]["steps"] <= last_step]
+    values = np.stack([np.interp(grid, run["steps"], run["success"]) for run in runs])
+    return grid, values.mean(0), values.std(0)
+
+
+def steps_to_reach(grid: np.ndarray, curve: np.ndarray, level: float) -> float:
+    reached = np.nonzero(curve >= level)[0]
+    return float(grid[reached[0]]) if reached.size else float("nan")
+
+
+def report_env(env_dir: Path, out_dir: Path) -> str:
+    runs = load_runs(env_dir)
+    if not runs:
+        return ""
+    arms = [arm for arm in ARMS if arm in runs] + sorted(set(runs) - set(ARMS))
+    common = min(run["steps"][-1] for arm in arms for run in runs[arm])  # equal env steps
+    curves = {arm: mean_curve(runs[arm], min(r["steps"][-1] for r in runs[arm])) for arm in arms}
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for arm in arms:
+        grid, mean, std = curves[arm]
+        ax.plot(grid, mean, label=f"{LABELS.get(arm, arm)} ({len(runs[arm])} seeds)")
+        ax.fill_between(grid, mean - std, mean + std, alpha=0.2)
+    ax.set(xlabel="env steps", ylabel="test success", ylim=(-0.02, 1.02), title=env_dir.name)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    (out_dir / env_dir.name).mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_dir / env_dir.name / "curves.png", dpi=150)
+    plt.close(fig)
+
+    base = curves.get("uniform")
+    base_final = base[1][-1] if base is not None else float("nan")
+    base_steps = steps_to_reach(base[0], base[1], base_final) if base is not None else float("nan")
+    base_epoch = np.mean([np.median(r["epoch_s"]) for r in runs["uniform"]]) if base else np.nan
+    lines = [
+        f"### {env_dir.name}",
+        "",
+        f"Equal env steps = {common:.0f}. Sample efficiency = env steps for HER to reach its "
+        f"final success ({base_final:.3f}) / env steps for the arm to reach it.",
+        "",
+        "| arm | seeds (status) | final success | best success | success @ equal steps | "
+        "sample efficiency vs HER | s / epoch | epoch time vs HER | energy-TD r |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for arm in arms:
+        grid, mean, std = curves[arm]
+        best = np.mean([run["success"].max() for run in runs[arm]])
+        at_common = [np.interp(common, run["steps"], run["success"]) for run in runs[arm]]
+        efficiency = base_steps / steps_to_reach(grid, mean, base_final)
+        epoch_s = np.mean([np.median(run["epoch_s"]) for run in runs[arm]])
+        statuses = ", ".join(f"{run['seed']} {run['status']}" for run in runs[arm])
+        r_values = [run["energy_td_r"][1] for run in runs[arm] if "energy_td_r" in run]
+        r = f"{np.mean([v[len(v) // 2] for v in r_values]):.2f}" if r_values else "–"
+        cells = [
+            LABELS.get(arm, arm),
+            f"{len(runs[arm])} ({statuses})",
+            f"{mean[-1]:.3f} ± {std[-1]:.3f}",
+            f"{best:.3f}",
+            f"{np.mean(at_common):.3f} ± {np.std(at_common):.3f}",
+            f"{efficiency:.2f}×",
+            f"{epoch_s:.1f}",
+            f"{epoch_s / base_epoch:.2f}×",
+            r,
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + "\n"
+    (out_dir / env_dir.name / "report.md").write_text(text)
+    return text
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("results", nargs="?", type=Path, default=Path("results"))
+    parser.add_argument("-o", "--out", type=Path, default=None, help="defaults to the results dir")
+    args = parser.parse_args()
+    out = args.out or args.results
+    for env_dir in sorted(p for p in args.results.iterdir() if p.is_dir()):
+        print(report_env(env_dir, out))
+
+
+if __name__ == "__main__":
+    main()
