@@ -5,7 +5,8 @@
 - core: ``transition_energy`` on 1e6 Fetch transitions (20,000 x 51 x 3), float32; and on
   Hand-shaped goals (quaternion, 10,000 x 101 x 7). Target: <= 0.2 s on 2 CPU cores.
 - env: FetchPickAndPlace-v4 ``GymEnv + DoubleToFloat`` with and without ``TrajectoryEnergy``,
-  stepped with random actions, runs interleaved. Target: the transform adds <= 5% per step.
+  stepped as a collector steps it, same seeds and actions, interleaved. Target: the transform
+  adds <= 5% per step.
 
 Medians of ``--repeats`` runs; writes ``energy_speed.json`` under ``--out``.
 """
@@ -51,6 +52,11 @@ def core_seconds(repeats: int) -> dict:
 
 
 def env_step_seconds(repeats: int, steps: int) -> dict:
+    """Per-step time of ``step_and_maybe_reset`` (what a collector calls), with and without energy.
+
+    Both envs replay the same seeds and actions (MuJoCo's step cost depends on the contacts);
+    each repeat times them back to back and the paired ratios' median is the overhead.
+    """
     env_id = "FetchPickAndPlace-v4"
 
     def make(with_energy: bool):
@@ -58,22 +64,29 @@ def env_step_seconds(repeats: int, steps: int) -> dict:
         transforms = [DoubleToFloat()]
         if with_energy:
             transforms.append(TrajectoryEnergy(**energy_preset(env_id, base)))
-        env = TransformedEnv(base, Compose(*transforms))
-        env.set_seed(0)
-        return env
+        return TransformedEnv(base, Compose(*transforms))
+
+    def time_steps(env, seed: int) -> float:
+        env.set_seed(seed)
+        actions = torch.rand(steps, 4, generator=torch.Generator().manual_seed(seed)) * 2 - 1
+        td = env.reset()
+        start = time.perf_counter()
+        for action in actions:
+            td["action"] = action
+            _, td = env.step_and_maybe_reset(td)
+        return (time.perf_counter() - start) / steps
 
     envs = {"plain": make(False), "energy": make(True)}
     times = {name: [] for name in envs}
-    for repeat in range(repeats):  # interleaved, so drift on a shared machine hits both alike
+    for repeat in range(repeats):
         for name, env in envs.items():
-            # same seed, same random actions: MuJoCo's step cost depends on the contacts
-            env.set_seed(repeat)
-            torch.manual_seed(repeat)
-            start = time.perf_counter()
-            env.rollout(steps, break_when_any_done=False)
-            times[name].append((time.perf_counter() - start) / steps)
-    plain, energy = (statistics.median(times[k]) for k in ("plain", "energy"))
-    return {"plain_step_s": plain, "energy_step_s": energy, "overhead": energy / plain - 1}
+            times[name].append(time_steps(env, repeat))
+    ratios = [e / p for p, e in zip(times["plain"], times["energy"], strict=True)]
+    return {
+        "plain_step_s": statistics.median(times["plain"]),
+        "energy_step_s": statistics.median(times["energy"]),
+        "overhead": statistics.median(ratios) - 1,
+    }
 
 
 def main() -> None:

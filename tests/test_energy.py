@@ -166,3 +166,12 @@ def test_differentiable():
 def test_bad_input_raises_value_error_naming_the_argument(ag, kwargs, match):
     with pytest.raises(ValueError, match=match):
         transition_energy(ag, **kwargs)
+
+
+def test_energy_step_rejects_non_finite_goals():
+    params = check_energy_params(3)
+    ok, bad = torch.zeros(3), torch.tensor([0.0, float("nan"), 0.0])
+    with pytest.raises(ValueError, match="non-finite"):
+        energy_step(ok, bad, torch.zeros(()), **params)
+    with pytest.raises(ValueError, match="non-finite"):
+        energy_step(ok, torch.tensor([float("inf"), 0.0, 0.0]), torch.zeros(()), **params)

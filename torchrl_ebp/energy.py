@@ -145,25 +145,24 @@ def _wrap(angle: Tensor) -> Tensor:
     return angle - (2 * math.pi) * torch.ceil((angle - math.pi) / (2 * math.pi))
 
 
-def _motion(prev_ag: Tensor, ag: Tensor, p: dict) -> Tensor:
-    """``w_k E_k + w_r E_r`` of state ``ag`` reached from ``prev_ag``: ``[...]``."""
+def _motion(prev_ag: Tensor, ag: Tensor, p: dict) -> tuple[Tensor, Tensor]:
+    """``(w_k E_k + w_r E_r of state ag reached from prev_ag, its height gain)``, both ``[...]``."""
     two_dt2 = 2 * p["dt"] ** 2
     dpos = ag[..., p["pos"]] - prev_ag[..., p["pos"]]
-    energy = dpos.square().sum(-1) * (p["weights"][1] * p["mass"] / two_dt2)
+    energy = (dpos * dpos).sum(-1) * (p["weights"][1] * p["mass"] / two_dt2)
     if p["quat"] is not None:
         euler = quaternion_to_euler(torch.stack((prev_ag[..., p["quat"]], ag[..., p["quat"]])))
         dang = euler[1] - euler[0]
         if p["wrap_angles"]:
             dang = _wrap(dang)
         inertia = dang.new_tensor(p["inertia"])
-        energy = energy + (inertia * dang.square()).sum(-1) * (p["weights"][2] / two_dt2)
-    return energy
+        energy = energy + (inertia * dang * dang).sum(-1) * (p["weights"][2] / two_dt2)
+    return energy, dpos[..., 2]
 
 
-def _increase(ag: Tensor, next_ag: Tensor, motion: Tensor, next_motion: Tensor, p: dict) -> Tensor:
-    """Clipped energy increase ``clip(E(t+1) - E(t), 0, E_max)``."""
-    z = p["pos"].start + 2
-    potential = (next_ag[..., z] - ag[..., z]) * (p["weights"][0] * p["mass"] * p["gravity"])
+def _increase(dz: Tensor, motion: Tensor, next_motion: Tensor, p: dict) -> Tensor:
+    """Clipped energy increase ``clip(E(t+1) - E(t), 0, E_max)`` for a height gain ``dz``."""
+    potential = dz * (p["weights"][0] * p["mass"] * p["gravity"])
     return (potential + (next_motion - motion)).clamp(min=0.0, max=p["clip_max"])
 
 
@@ -185,9 +184,13 @@ def energy_step(
     Returns:
         ``(e_t, motion energy of s_{t+1})``, both ``[...]``.
     """
-    next_motion = _motion(achieved_goal, next_achieved_goal, params)
-    e = _increase(achieved_goal, next_achieved_goal, motion_energy, next_motion, params)
-    _check_finite(e, "the achieved goal")
+    next_motion, dz = _motion(achieved_goal, next_achieved_goal, params)
+    e = _increase(dz, motion_energy, next_motion, params)
+    # one reduction and one host sync: NaN or inf anywhere in pos/quat reaches this sum
+    if not math.isfinite(float((e + next_motion).sum())):
+        raise ValueError(
+            "the achieved goal contains non-finite values (NaN or inf) where energy is read."
+        )
     return e, next_motion
 
 
@@ -239,9 +242,9 @@ def transition_energy(
         )
     _check_finite(achieved_goal, "achieved_goal")
     ag, next_ag = achieved_goal[..., :-1, :], achieved_goal[..., 1:, :]
-    next_motion = _motion(ag, next_ag, p)
+    next_motion, dz = _motion(ag, next_ag, p)
     motion = torch.nn.functional.pad(next_motion[..., :-1], (1, 0))  # zero velocity before s_0
-    return _increase(ag, next_ag, motion, next_motion, p)
+    return _increase(dz, motion, next_motion, p)
 
 
 def trajectory_energy(achieved_goal: Tensor, **params) -> Tensor:
