@@ -67,3 +67,37 @@ def test_targets_are_evaluated(report):
     for target in targets:
         assert target["status"] in {"PASS", "MISS", "N/A"}
         assert (target["value"] is None) == (target["status"] == "N/A")
+
+
+TRAINING_SCRIPT = SCRIPT.parent / "training_overhead.py"
+
+
+def test_training_overhead_quick_writes_its_schema(tmp_path):
+    """benchmarks/training_overhead.py --quick: every arm timed, ratios and targets reported."""
+    proc = subprocess.run([sys.executable, str(TRAINING_SCRIPT), "--quick", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "PASS" in proc.stdout or "MISS" in proc.stdout
+    report = json.loads((tmp_path / "training_overhead.json").read_text())
+    meta = report["meta"]
+    for key in ("date", "versions", "cpu_model", "torch_threads", "quick"):
+        assert meta[key] is not None, key
+    assert meta["quick"] is True and meta["torch_threads"] == 1
+    assert {"torch", "torchrl", "stable-baselines3"} <= set(meta["versions"])
+    sched = report["schedule"]
+    for key in ("env_id", "epochs", "cycles", "episodes_per_cycle", "batches", "batch_size"):
+        assert key in sched, key
+    assert set(report["arms"]) == {"uniform", "ebp", "per"}
+    for rec in report["arms"].values():
+        assert set(rec["seconds_per_epoch"]) == {"collect", "sample", "update", "total"}
+        assert all(v > 0 for v in rec["seconds_per_epoch"].values())
+        assert set(rec["ratio_to_uniform"]) == {"collect", "sample", "update", "total"}
+        assert rec["env_steps_per_s"] > 0 and rec["updates_per_s"] > 0
+    assert report["arms"]["uniform"]["ratio_to_uniform"]["total"] == 1.0
+    sb3 = report["sb3"]
+    assert set(sb3["seconds_per_epoch"]) == {"collect", "train", "total"}
+    assert sb3["env_steps_per_s"] > 0 and sb3["updates_per_s"] > 0
+    assert sb3["updates"] == sched["batches"] * sched["cycles"] * sched["epochs"]
+    assert [t["name"] for t in report["targets"]] == [
+        "ebp_epoch_time_vs_uniform", "recipe_env_steps_per_s_vs_sb3", "recipe_updates_per_s_vs_sb3"]
+    assert all(t["status"] in {"PASS", "MISS"} for t in report["targets"])
