@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
+import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -102,6 +104,8 @@ def main() -> None:
         "versions": {"torch": torch.__version__, "torchrl": torchrl.__version__},
         "cpu": platform.processor() or platform.machine(),
         "threads": torch.get_num_threads(),
+        "load_avg_before": os.getloadavg(),
+        "command": "python benchmarks/energy_speed.py " + " ".join(sys.argv[1:]),
         "core": core,
         "env": env,
         "targets": {
