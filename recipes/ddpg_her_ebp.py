@@ -33,6 +33,7 @@ from utils import (
     make_loss,
     make_optimizers,
     make_replay_buffer,
+    number_episodes,
     per_beta,
     prepare_run_dir,
     resolve_device,
@@ -104,7 +105,7 @@ def main(cfg: DictConfig) -> None:
                 collector.reset()
                 episodes = next(train_batches)  # [workers * episodes_per_cycle * T]
                 check_episodes(episodes, workers * cfg.episodes_per_cycle)
-                rb.extend(episodes)
+                rb.extend(number_episodes(episodes, progress.episodes))
                 update_normalizers(normalizers, episodes, cfg)
                 progress.add_episodes(episodes, buffer_episodes)
                 t1 = time.perf_counter()

@@ -276,6 +276,20 @@ def check_episodes(batch: TensorDictBase, episodes: int) -> None:
         )
 
 
+def number_episodes(batch: TensorDictBase, first_id: int) -> TensorDictBase:
+    """Sets ``("collector", "traj_ids")`` ``[E·T]`` to ``first_id, first_id + 1, …`` per episode.
+
+    Multi-process collectors hand out ids in the order the workers happen to finish; the
+    samplers group steps by these ids, so ids from the run's episode counter keep runs (and
+    resumed runs) reproducible.
+    """
+    done = batch["next", "done"].reshape(-1)
+    first = torch.ones_like(done)
+    first[1:] = done[:-1]
+    batch["collector", "traj_ids"] = first_id + first.long().cumsum(0) - 1
+    return batch
+
+
 def make_replay_buffer(cfg: DictConfig, reward_fn: Callable) -> TensorDictReplayBuffer:
     """A stock TorchRL buffer whose sampler draws (EBP, uniform or PER) and relabels (HER).
 

@@ -101,12 +101,14 @@ def test_fetch_reach_learns_with_ebp(tmp_path):
     assert plot.returncode == 0 and (tmp_path / "c.png").stat().st_size > 0, plot.stderr
 
 
-@pytest.mark.parametrize("sampler", ["ebp", "per"])
-def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler):
+@pytest.mark.parametrize("sampler, workers", [("ebp", 1), ("per", 2)])
+def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler, workers):
     """Ctrl-C mid-epoch checkpoints at the end of the cycle; resume=PATH then continues so
     exactly that every logged value equals the one of a run that was never stopped (the same
-    episodes, updates and RNG draws: no transition lost or repeated)."""
-    args = ["env=fetch_reach", f"sampler={sampler}", "epochs=2", *TINY]
+    episodes, updates and RNG draws: no transition lost or repeated), with one env or two
+    worker processes."""
+    args = ["env=fetch_reach", f"sampler={sampler}", f"collector.num_workers={workers}", "epochs=2"]
+    args += TINY
     whole = tmp_path / "whole"
     assert run(*args, f"run_dir={whole}").returncode == 0
 
@@ -128,9 +130,9 @@ def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler)
     assert proc.returncode == 130, rest[-2000:]
     assert f"continue with resume={stopped}" in rest
     state = checkpoint(stopped)["progress"]
-    assert (state["epoch"], state["cycle"]) < (2, 0) and state["env_steps"] == 100 * (
-        3 * state["epoch"] + state["cycle"]
-    )
+    steps_per_cycle = workers * 2 * 50
+    assert (state["epoch"], state["cycle"]) < (2, 0)
+    assert state["env_steps"] == steps_per_cycle * (3 * state["epoch"] + state["cycle"])
 
     resumed = run(*args, f"resume={stopped}")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
@@ -145,7 +147,7 @@ def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler)
         "progress/updates",
     ):
         assert scalar(stopped, name) == scalar(whole, name), name
-    assert checkpoint(stopped)["progress"]["env_steps"] == 600
+    assert scalar(stopped, "progress/env_steps")[-1][0] == 6 * steps_per_cycle
 
 
 def test_resume_refuses_bad_paths_and_configs(tmp_path):
@@ -265,15 +267,6 @@ def test_smoke_one_short_epoch(tmp_path, preset):
     horizon = OmegaConf.load(run_dir / "config.yaml").env.horizon
     assert scalar(run_dir, "progress/env_steps") == [(2 * horizon, 2.0 * horizon)]
     assert 0.0 <= scalar(run_dir, "test/success")[0][1] <= 1.0
-
-
-def test_two_workers(tmp_path):
-    run_dir = tmp_path / "two"
-    out = run("env=fetch_reach", "epochs=1", *TINY, "collector.num_workers=2", f"run_dir={run_dir}")
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert scalar(run_dir, "progress/env_steps") == [
-        (600, 600.0)
-    ]  # 3 cycles x 2 workers x 2 episodes x 50
 
 
 # ---- the pieces ---------------------------------------------------------------------------
