@@ -33,6 +33,7 @@ from utils import (
     make_loss,
     make_optimizers,
     make_replay_buffer,
+    max_action,
     number_episodes,
     per_beta,
     prepare_run_dir,
@@ -57,9 +58,8 @@ def main(cfg: DictConfig) -> None:
     env = env_maker(cfg.env)()
     check_env(env, cfg.env, reward_fn)
     actor, critic, exploration_policy, normalizers = make_agent(cfg, env, device)
-    max_u = float(env.action_spec_unbatched.space.high.max())
+    loss_module, target_updater = make_loss(cfg, actor, critic, max_action(env))
     env.close()
-    loss_module, target_updater = make_loss(cfg, actor, critic, max_u)
     optimizers = make_optimizers(cfg, actor, critic)
     rb = make_replay_buffer(cfg, reward_fn)
 

@@ -358,6 +358,17 @@ def make_mlp(in_features: int, out_features: int, cfg: DictConfig) -> MLP:
     return mlp
 
 
+def max_action(env: TransformedEnv) -> float:
+    """``max_u`` of an action space ``[-max_u, max_u]^A`` (the baselines assume that shape)."""
+    low, high = env.action_spec_unbatched.space.low, env.action_spec_unbatched.space.high
+    max_u = float(high.max())
+    if not (torch.all(high == max_u) and torch.all(low == -max_u)):
+        raise ValueError(
+            f"the action space must be [-max_u, max_u] in every dimension; got [{low}, {high}]."
+        )
+    return max_u
+
+
 def make_agent(cfg: DictConfig, env: TransformedEnv, device: torch.device):
     """Actor, critic and the exploration policy, all reading raw ``observation``/``desired_goal``.
 
@@ -372,13 +383,7 @@ def make_agent(cfg: DictConfig, env: TransformedEnv, device: torch.device):
     Returns:
         ``actor, critic, exploration_policy, (obs_normalizer, goal_normalizer)``.
     """
-    action_spec = env.action_spec_unbatched
-    low, high = action_spec.space.low, action_spec.space.high
-    max_u = float(high.max())
-    if not (torch.all(high == max_u) and torch.all(low == -max_u)):
-        raise ValueError(
-            f"the action space must be [-max_u, max_u] in every dimension; got [{low}, {high}]."
-        )
+    action_spec, max_u = env.action_spec_unbatched, max_action(env)
     obs_dim = env.observation_spec["observation"].shape[-1]
     goal_dim = env.observation_spec["desired_goal"].shape[-1]
     action_dim = action_spec.shape[-1]
