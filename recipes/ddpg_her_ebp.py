@@ -19,7 +19,7 @@ import hydra
 import torch
 import tqdm
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from utils import (
     GracefulInterrupt,
     Progress,
@@ -50,6 +50,7 @@ def main(cfg: DictConfig) -> None:
     # ---- run directory, device, seeds: every input error is raised here, before any work
     run_dir, checkpoint = prepare_run_dir(cfg)
     device = resolve_device(cfg.device)
+    logger = make_logger(cfg, run_dir, None if checkpoint is None else checkpoint["logger"])
     torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
 
@@ -82,7 +83,7 @@ def main(cfg: DictConfig) -> None:
     progress = Progress()
     if checkpoint is not None:
         progress = load_checkpoint(run_dir, checkpoint, loss_module, optimizers, rb)
-    logger = make_logger(cfg, run_dir, None if checkpoint is None else checkpoint["logger"])
+    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)  # this run's (resumed: epochs)
     interrupt.install()
     workers = cfg.collector.num_workers
     buffer_episodes = cfg.buffer_size // cfg.env.horizon

@@ -641,6 +641,7 @@ def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None) -> Logger:
             raise RuntimeError(
                 f"logger={backend} needs the {module} package: pip install {module}"
             ) from err
+    run_dir.mkdir(parents=True, exist_ok=True)
     if state is not None:
         state = {**state, "log_dir": str(run_dir.parent.absolute()), "exp_name": run_dir.name}
     kwargs = {}
@@ -663,7 +664,8 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
     """The run directory and, with ``resume=PATH``, its checkpoint, checked against ``cfg``.
 
     Raises before any work when ``resume`` has no checkpoint or a different config, and when a
-    fresh run would overwrite one.
+    fresh run would overwrite one. Writes nothing: the run writes ``run_dir/config.yaml`` once
+    every check has passed, just before it starts.
     """
     if cfg.resume is None:
         run_dir = Path(cfg.run_dir)
@@ -677,8 +679,6 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
                 f"run_dir={run_dir} holds the config.yaml of a run that stopped before its first "
                 "checkpoint: delete the directory or choose another run_dir."
             )
-        run_dir.mkdir(parents=True, exist_ok=True)
-        OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
         return run_dir, None
     run_dir = Path(cfg.resume)
     if not (run_dir / CHECKPOINT).is_file():
@@ -703,7 +703,6 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
             f"({run_dir / 'config.yaml'}); "
             f"only {', '.join(RESUMABLE_KEYS)} may change:\n  " + "\n  ".join(diff)
         )
-    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)  # e.g. with more epochs
     return run_dir, checkpoint
 
 
