@@ -202,7 +202,7 @@ def main() -> None:
             epochs = int(OmegaConf.load(config).epochs)
             seed = int(seed.removeprefix("seed"))
             export(Job(env, arm, seed, epochs, runs=args.runs, results=args.results), "ok")
-            print(f"exported: {env}/{arm}/{seed}")
+            print(f"exported: {env}/{arm}/seed{seed}")
         return
     jobs = [
         Job(env, arm, seed, args.epochs, args.overrides, args.runs.absolute(), args.results)
