@@ -15,18 +15,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
-import sys
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
 import gymnasium as gym
 import gymnasium_robotics
 import torch
-import torchrl
+from machine import machine_info
 from torchrl.envs import Compose, DoubleToFloat, GymEnv, TransformedEnv
 
 from torchrl_ebp import TrajectoryEnergy, energy_preset, transition_energy
@@ -100,12 +96,7 @@ def main() -> None:
     gym.register_envs(gymnasium_robotics)
     core, env = core_seconds(args.repeats), env_step_seconds(args.repeats, args.steps)
     result = {
-        "date": datetime.now(UTC).isoformat(timespec="seconds"),
-        "versions": {"torch": torch.__version__, "torchrl": torchrl.__version__},
-        "cpu": platform.processor() or platform.machine(),
-        "threads": torch.get_num_threads(),
-        "load_avg_before": os.getloadavg(),
-        "command": "python benchmarks/energy_speed.py " + " ".join(sys.argv[1:]),
+        "meta": machine_info(),
         "core": core,
         "env": env,
         "targets": {

@@ -40,16 +40,11 @@ before any further write; the after-write measurement records the error it raise
 from __future__ import annotations
 
 import argparse
-import datetime
 import gc
-import importlib.metadata
 import json
 import math
 import os
-import platform
 import statistics
-import subprocess
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -57,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from machine import machine_info
 from tensordict import TensorDict
 from torchrl.data import (
     HERReplayBuffer,
@@ -633,50 +629,14 @@ def plot(results: dict, sizes: list[int], batch_sizes: list[int], path: Path) ->
     plt.close(fig)
 
 
-def _version(package: str) -> str | None:
-    try:
-        return importlib.metadata.version(package)
-    except importlib.metadata.PackageNotFoundError:
-        return None
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _git_commit() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).parent, check=False)
-    except OSError:
-        return None
-    return out.stdout.strip() or None
-
-
 def metadata(args, device: torch.device) -> dict:
-    packages = ("torch", "torchrl", "tensordict", "numpy", "stable-baselines3", "gymnasium",
-                "gymnasium-robotics", "mujoco")
     return {
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "python": platform.python_version(),
-        "versions": {p: _version(p) for p in packages},
-        "git_commit": _git_commit(),
-        "cpu_model": _cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
+        **machine_info(),
         "device": str(device),
         "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
         "quick": args.quick,
         "repeats": args.repeats,
         "min_time_s": args.min_time,
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
     }
 
 

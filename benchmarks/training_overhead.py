@@ -36,13 +36,9 @@ and train time. Speed is reported, never asserted: the targets print PASS or MIS
 from __future__ import annotations
 
 import argparse
-import datetime
-import importlib.metadata
 import json
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections import defaultdict
@@ -58,11 +54,10 @@ import torch  # noqa: E402
 import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before torchrl)
 from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
+from machine import machine_info  # noqa: E402
 
 ARMS = ("uniform", "ebp", "per")
 PHASES = ("collect", "sample", "update")
-PACKAGES = ("torch", "torchrl", "tensordict", "numpy", "stable-baselines3", "gymnasium",
-            "gymnasium-robotics", "mujoco", "hydra-core")
 FULL = dict(env="fetch_push", epochs=1, cycles=10, episodes_per_cycle=2, batches=40,
             batch_size=256, buffer_size=1_000_000, warmup=1)
 QUICK = dict(env="fetch_reach", epochs=1, cycles=1, episodes_per_cycle=1, batches=2,
@@ -229,31 +224,6 @@ class SB3Arm:
 # --------------------------------------------------------------------------------------------
 
 
-def _version(package: str) -> str | None:
-    try:
-        return importlib.metadata.version(package)
-    except importlib.metadata.PackageNotFoundError:
-        return None
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _git_commit() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             cwd=ROOT, check=False)
-    except OSError:
-        return None
-    return out.stdout.strip() or None
 
 
 def _rates(times: dict, work: str) -> dict:
@@ -315,19 +285,12 @@ def build_report(args, sched, arms, sb3, load_before, wall_s) -> dict:
     cfg = arms[0].cfg
     return {
         "meta": {
-            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "python": platform.python_version(),
-            "versions": {p: _version(p) for p in PACKAGES},
-            "git_commit": _git_commit(),
-            "cpu_model": _cpu_model(),
-            "cpu_count": os.cpu_count(),
-            "torch_threads": torch.get_num_threads(),
+            **machine_info(),
             "device": "cpu",
             "load_avg_before": load_before,
             "load_avg_after": list(os.getloadavg()),
             "wall_s": wall_s,
             "quick": args.quick,
-            "command": " ".join([Path(sys.executable).name, *sys.argv]),
         },
         "schedule": {
             **sched,
