@@ -44,6 +44,8 @@ from utils import (
     update_normalizers,
 )
 
+from torchrl_ebp.analysis import energy_td_correlation
+
 
 @hydra.main(version_base="1.3", config_path="config", config_name="config")
 def main(cfg: DictConfig) -> None:
@@ -175,6 +177,12 @@ def main(cfg: DictConfig) -> None:
             }
             if cfg.sampler.name == "per":
                 metrics["train/per_beta"] = rb.sampler.beta
+            every = cfg.analysis.energy_td_every
+            if every and (progress.epoch + 1) % every == 0:  # the paper's Fig. 5, on request
+                draw = torch.Generator().manual_seed(cfg.seed + progress.epoch)  # own RNG
+                metrics["analysis/energy_td_r"] = energy_td_correlation(
+                    rb, loss_module, max_trajectories=cfg.analysis.trajectories, generator=draw
+                )["pearson_r"]
             logger.log_metrics(metrics, step=progress.env_steps)
             progress.epoch, progress.cycle, progress.epoch_sums = progress.epoch + 1, 0, {}
             summary = dict(

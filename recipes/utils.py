@@ -66,7 +66,7 @@ from torchrl_ebp.transforms import TrajectoryEnergy
 CONFIG_DIR = Path(__file__).parent / "config"
 CHECKPOINT = "checkpoint.pt"
 # Keys a resumed run may change; everything else must match the checkpoint's config.
-RESUMABLE_KEYS = ("resume", "run_dir", "epochs", "device", "threads")
+RESUMABLE_KEYS = ("resume", "run_dir", "epochs", "device", "threads", "analysis")
 
 
 def presets(group: str) -> list[str]:

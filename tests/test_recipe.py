@@ -436,3 +436,14 @@ def test_running_normalizer_matches_the_baselines_normalizer():
     torch.testing.assert_close(norm(x), expected)
     assert set(dict(norm.named_buffers())) == {"sum", "sumsq", "count", "mean", "std"}
     assert not list(norm.parameters())
+
+
+def test_energy_td_correlation_is_logged_on_request(tmp_path):
+    """``analysis.energy_td_every=1`` logs the paper's Fig. 5 statistic every epoch, in [-1, 1]."""
+    run_dir = tmp_path / "run"
+    every = "analysis.energy_td_every=1"
+    out = run("env=fetch_reach", "epochs=2", *TINY, every, f"run_dir={run_dir}")
+    assert out.returncode == 0, out.stderr[-3000:]
+    logged = scalar(run_dir, "analysis/energy_td_r")
+    assert [step for step, _ in logged] == [s for s, _ in scalar(run_dir, "test/success")]
+    assert all(-1.0 <= r <= 1.0 for _, r in logged), logged

@@ -44,6 +44,11 @@ exploration:
   noise_eps: 0.2          # Gaussian noise std, times max_u
   random_eps: 0.3         # probability of a uniform random action
 
+analysis:                 # logging only: may change on resume
+  energy_td_every: 0      # every N epochs log analysis/energy_td_r, the Pearson r of trajectory
+                          # energy vs mean |TD error| per trajectory (paper Fig. 5); 0 = off
+  trajectories: 1000      # trajectories of the buffer it scores
+
 normalizer:               # running mean/std of observations and goals, inside both networks
   clip_obs: 200.0         # inputs clipped to [-clip_obs, clip_obs] first
   clip_range: 5.0         # normalised values clipped to [-clip_range, clip_range]
