@@ -37,8 +37,8 @@ seed: 1
 device: auto
 threads: 1
 run_dir: runs/fetch_push/ebp/seed1
-resume: null
-epochs: 30
+resume: runs/fetch_push/ebp/seed1
+epochs: 50
 cycles: 50
 episodes_per_cycle: 2
 batches: 40
