@@ -103,11 +103,6 @@ def goal_steps(
     )
 
 
-def _next(key: NestedKey) -> tuple[str, ...]:
-    key = unravel_key(key)
-    return ("next", *key) if isinstance(key, tuple) else ("next", key)
-
-
 def relabel(
     batch: TensorDictBase,
     goal: torch.Tensor,
@@ -137,8 +132,8 @@ def relabel(
         like the stored reward (``[B, 1]`` when there is none).
     """
     B = batch.batch_size[0]
-    next_goal_key = _next(desired_goal_key)
-    next_ag_key = _next(achieved_goal_key)
+    next_goal_key = unravel_key(("next", desired_goal_key))
+    next_ag_key = unravel_key(("next", achieved_goal_key))
     desired = batch.get(desired_goal_key, None)
     achieved = batch.get(next_ag_key, None)
     for name, value in ((desired_goal_key, desired), (next_ag_key, achieved)):

@@ -57,7 +57,6 @@ from torchrl.data.replay_buffers.samplers import PrioritizedSampler, Sampler
 from torchrl.data.replay_buffers.storages import Storage, TensorStorage
 
 from torchrl_ebp.her import (
-    _next,
     check_her_ratio,
     check_strategy,
     goal_steps,
@@ -172,7 +171,7 @@ class _Hindsight:
         self.desired_goal_key = unravel_key(desired_goal_key)
         self.reward_key = unravel_key(reward_key)
         self.relabeled_key = unravel_key(relabeled_key)
-        self._next_achieved_goal_key = _next(self.achieved_goal_key)
+        self._next_achieved_goal_key = unravel_key(("next", self.achieved_goal_key))
         self._index: TrajectoryIndex | None = None
         self._tables: _Tables | None = None
         self._reset_pending()
