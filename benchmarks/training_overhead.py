@@ -52,6 +52,7 @@ sys.path.insert(0, str(RECIPES))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before torchrl)
+import workers  # noqa: E402  (recipes/workers.py)
 from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 from machine import machine_info  # noqa: E402
@@ -90,7 +91,7 @@ class RecipeArm:
         self.device = torch.device("cpu")
         recipe.seed_everything(cfg.seed)
         reward_fn = instantiate(cfg.env.reward)
-        env = recipe.env_maker(cfg.env)()
+        env = recipe.make_env(cfg.env)
         self.actor, critic, exploration, self.normalizers = recipe.make_agent(
             cfg, env, self.device)
         max_u = float(env.action_spec_unbatched.space.high.max())
@@ -98,7 +99,7 @@ class RecipeArm:
         self.loss, self.target_updater = recipe.make_loss(cfg, self.actor, critic, max_u)
         self.optimizers = recipe.make_optimizers(cfg, self.actor, critic)
         self.rb = recipe.make_replay_buffer(cfg, reward_fn)
-        self.collector = recipe.make_collector(
+        self.collector = workers.make_collector(
             cfg, exploration, episodes=cfg.episodes_per_cycle, deterministic=False,
             device=self.device)
         self.batches = iter(self.collector)
@@ -108,11 +109,9 @@ class RecipeArm:
     def cycle(self, timed: bool = True) -> None:
         cfg, rb = self.cfg, self.rb
         t0 = time.perf_counter()
-        self.collector.update_policy_weights_()
-        self.collector.set_seed(cfg.seed + self.env_steps)
-        self.collector.reset()
-        episodes = next(self.batches)
-        recipe.check_episodes(episodes, cfg.episodes_per_cycle)
+        episodes = workers.collect(
+            self.collector, self.batches, seed=cfg.seed + self.env_steps,
+            episodes=cfg.episodes_per_cycle, role="training", env_id=cfg.env.id)
         rb.extend(episodes)
         recipe.update_normalizers(self.normalizers, episodes, cfg)
         self.env_steps += episodes.numel()
@@ -148,7 +147,7 @@ class RecipeArm:
             self.times["updates"].append(cfg.batches)
 
     def close(self) -> None:
-        recipe.shutdown(self.collector)
+        workers.shutdown(self.collector)
 
 
 class SB3Arm:

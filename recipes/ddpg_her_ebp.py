@@ -4,10 +4,12 @@
     python recipes/ddpg_her_ebp.py --help
 
 A cycle writes ``episodes_per_cycle`` whole episodes per worker into the replay buffer and
-updates the obs/goal normalisers from them, runs ``batches`` DDPG updates on relabeled batches,
-then one polyak update of the targets. An epoch is ``cycles`` cycles, then ``eval_episodes``
-deterministic episodes per worker (success = ``is_success`` at the last step), logging and a
-checkpoint. The builders are in ``utils.py``; the hyperparameters in ``config/``.
+updates the obs/goal normalisers from them, runs ``batches`` DDPG updates per worker (or
+``collector.utd_ratio`` per env step) on relabeled batches, then one polyak update of the
+targets. An epoch is ``cycles`` cycles, then ``eval_episodes`` deterministic episodes per
+worker (success = ``is_success`` at the last step), logging and a checkpoint. Workers are local
+processes or Ray actors (``workers.py``); the learner and the buffer stay in this process. The
+builders are in ``utils.py``; the hyperparameters in ``config/``.
 """
 
 from __future__ import annotations
@@ -24,24 +26,30 @@ from utils import (
     GracefulInterrupt,
     Progress,
     check_env,
-    check_episodes,
-    env_maker,
     load_checkpoint,
     make_agent,
-    make_collector,
+    make_env,
     make_logger,
     make_loss,
     make_optimizers,
     make_replay_buffer,
     max_action,
-    number_episodes,
     per_beta,
     prepare_run_dir,
     resolve_device,
     save_checkpoint,
     seed_everything,
-    shutdown,
     update_normalizers,
+    updates_per_cycle,
+)
+from workers import (
+    WorkerFailure,
+    check_collector_config,
+    collect,
+    connect_ray,
+    make_collector,
+    number_episodes,
+    shutdown,
 )
 
 from torchrl_ebp.analysis import energy_td_correlation
@@ -50,6 +58,7 @@ from torchrl_ebp.analysis import energy_td_correlation
 @hydra.main(version_base="1.3", config_path="config", config_name="config")
 def main(cfg: DictConfig) -> None:
     # ---- run directory, device, seeds: every input error is raised here, before any work
+    check_collector_config(cfg)
     run_dir, checkpoint = prepare_run_dir(cfg)
     device = resolve_device(cfg.device)
     logger = make_logger(cfg, run_dir, None if checkpoint is None else checkpoint["logger"])
@@ -58,7 +67,7 @@ def main(cfg: DictConfig) -> None:
 
     # ---- env (checked against its preset), agent, loss, optimisers, replay buffer
     reward_fn = instantiate(cfg.env.reward)
-    env = env_maker(cfg.env)()
+    env = make_env(cfg.env)
     check_env(env, cfg.env, reward_fn)
     actor, critic, exploration_policy, normalizers = make_agent(cfg, env, device)
     loss_module, target_updater = make_loss(cfg, actor, critic, max_action(env))
@@ -68,6 +77,8 @@ def main(cfg: DictConfig) -> None:
 
     # ---- collectors: training episodes with exploration, deterministic test episodes
     interrupt = GracefulInterrupt()
+    if cfg.collector.backend == "ray":
+        connect_ray(cfg)
     with interrupt.ignored():  # workers ignore Ctrl-C; the loop stops them cleanly
         collector = make_collector(
             cfg,
@@ -88,6 +99,7 @@ def main(cfg: DictConfig) -> None:
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)  # this run's (resumed: epochs)
     interrupt.install()
     workers = cfg.collector.num_workers
+    updates = updates_per_cycle(cfg)
     buffer_episodes = cfg.buffer_size // cfg.env.horizon
 
     start = time.perf_counter() - progress.elapsed
@@ -97,24 +109,27 @@ def main(cfg: DictConfig) -> None:
         unit="cycle",
         dynamic_ncols=True,
     )
+    failure = None
     try:
         while progress.epoch < cfg.epochs and not interrupt.requested:
             while progress.cycle < cfg.cycles and not interrupt.requested:
-                # 1. collect whole episodes from seeded resets (so a resumed run replays the same
-                #    episodes), store them, update the normalisers
+                # 1. collect whole episodes from every worker, store them, update the normalisers
                 t0 = time.perf_counter()
-                collector.update_policy_weights_()
-                collector.set_seed(cfg.seed + progress.env_steps)
-                collector.reset()
-                episodes = next(train_batches)  # [workers * episodes_per_cycle * T]
-                check_episodes(episodes, workers * cfg.episodes_per_cycle)
+                episodes = collect(  # [workers * episodes_per_cycle * T]
+                    collector,
+                    train_batches,
+                    seed=cfg.seed + progress.env_steps,
+                    episodes=workers * cfg.episodes_per_cycle,
+                    role="training",
+                    env_id=cfg.env.id,
+                )
                 rb.extend(number_episodes(episodes, progress.episodes))
                 update_normalizers(normalizers, episodes, cfg)
                 progress.add_episodes(episodes, buffer_episodes)
                 t1 = time.perf_counter()
 
                 # 2. DDPG updates on relabeled batches
-                for _ in range(cfg.batches):
+                for _ in range(updates):
                     if cfg.sampler.name == "per":
                         rb.sampler.beta = per_beta(cfg, progress.updates)
                     batch = rb.sample()  # [batch_size], relabeled, on the buffer's device (CPU)
@@ -124,9 +139,7 @@ def main(cfg: DictConfig) -> None:
                     (loss["loss_actor"] + loss["loss_value"]).backward()
                     for optimizer in optimizers:
                         optimizer.step()
-                    if (
-                        cfg.sampler.name == "per"
-                    ):  # DDPGLoss's td_error is delta^2; PER wants |delta|
+                    if cfg.sampler.name == "per":  # DDPGLoss's td_error is delta^2; PER: |delta|
                         rb.update_priority(batch["index"], loss["td_error"].sqrt().cpu())
                     progress.updates += 1
                     progress.add(
@@ -146,11 +159,14 @@ def main(cfg: DictConfig) -> None:
                 break
 
             # ---- end of epoch: test episodes, log, checkpoint
-            evaluator.update_policy_weights_()
-            evaluator.set_seed(cfg.seed + 10**9 + progress.epoch * workers)
-            evaluator.reset()
-            test = next(test_batches)  # [workers * eval_episodes * T]
-            check_episodes(test, workers * cfg.eval_episodes)
+            test = collect(  # [workers * eval_episodes * T]
+                evaluator,
+                test_batches,
+                seed=cfg.seed + 10**9 + progress.epoch * workers,
+                episodes=workers * cfg.eval_episodes,
+                role="test",
+                env_id=cfg.env.id,
+            )
             test_success = (
                 test["next", "is_success"][test["next", "done"].squeeze(-1)].double().mean().item()
             )
@@ -169,7 +185,7 @@ def main(cfg: DictConfig) -> None:
                 "buffer/zero_energy_fraction": (energy == 0).float().mean().item(),
                 "buffer/transitions": len(rb),
                 "time/env_steps_per_s": steps_per_cycle / means["collect_time"],
-                "time/updates_per_s": cfg.batches / means["update_time"],
+                "time/updates_per_s": updates / means["update_time"],
                 "time/wall": time.perf_counter() - start,
                 "progress/epoch": progress.epoch + 1,
                 "progress/env_steps": progress.env_steps,
@@ -196,18 +212,23 @@ def main(cfg: DictConfig) -> None:
             pbar.write(" ".join(f"{key}={value}" for key, value in summary.items()))
             progress.elapsed = time.perf_counter() - start
             save_checkpoint(run_dir, cfg, progress, loss_module, optimizers, rb, logger)
-        if interrupt.requested:
-            progress.elapsed = time.perf_counter() - start
-            save_checkpoint(run_dir, cfg, progress, loss_module, optimizers, rb, logger)
-            pbar.write(
-                f"checkpoint saved at epoch {progress.epoch}, cycle {progress.cycle}: "
-                f"continue with resume={run_dir}"
-            )
+    except WorkerFailure as err:  # nothing of the failed cycle was stored: stop at the last one
+        failure = err
     finally:
         pbar.close()
         shutdown(collector, evaluator)
-    if interrupt.requested:
-        sys.exit(130)  # the shell's code for Ctrl-C: the run stopped early, its checkpoint is saved
+    if failure is not None and progress.env_steps == 0:  # nothing stored yet: nothing to save
+        sys.exit(f"{failure}.\nNo cycle had finished, so there is no checkpoint: start again.")
+    if interrupt.requested or failure is not None:
+        progress.elapsed = time.perf_counter() - start
+        save_checkpoint(run_dir, cfg, progress, loss_module, optimizers, rb, logger)
+        print(
+            ("" if failure is None else f"{failure}.\n")
+            + f"checkpoint saved at epoch {progress.epoch}, cycle {progress.cycle}: continue "
+            f"with resume={run_dir}",
+            file=sys.stdout if failure is None else sys.stderr,
+        )
+        sys.exit(1 if failure is not None else 130)  # 130: the shell's code for Ctrl-C
 
 
 if __name__ == "__main__":

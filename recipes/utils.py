@@ -6,7 +6,6 @@ a number of episodes, ``T`` the horizon, ``B`` a batch size, ``O``/``G``/``A`` t
 goal and action sizes.
 """
 
-# ruff: noqa: E402  (MuJoCo is imported before torchrl, see below)
 from __future__ import annotations
 
 import dataclasses
@@ -19,49 +18,28 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
-INSTALL_HINT = (
-    "install the simulator stack pinned in pyproject.toml: pip install 'mujoco>=3.3,<3.4' "
-    "gymnasium-robotics==1.4.2"
-)
-GL_HINT = (
-    "MuJoCo could not set up its OpenGL backend (MUJOCO_GL={gl!r}). Training renders nothing: "
-    "unset MUJOCO_GL, or install the backend's system libraries (egl: libegl1, osmesa: "
-    "libosmesa6; glfw needs a display)."
-)
-try:  # first, because torchrl imports MuJoCo too: a broken install or GL backend fails here
-    import mujoco  # noqa: F401
-except ModuleNotFoundError:
-    pass  # make_env says that the tasks need it
-except Exception as err:
-    gl = os.environ.get("MUJOCO_GL")
-    raise RuntimeError(
-        f"MuJoCo failed to import: {type(err).__name__}: {err}. "
-        + (INSTALL_HINT if gl is None else GL_HINT.format(gl=gl))
-    ) from err
+# first: it checks MuJoCo before torchrl imports it (an install or GL problem gets a hint)
+from torchrl_ebp.envs import UnknownEnvError, make_goal_env
 
+# isort: split
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import Compose, DoubleToFloat, GymEnv, TransformedEnv
-from torchrl.envs.libs.gym import default_info_dict_reader
-from torchrl.envs.utils import ExplorationType
+from torchrl.envs import TransformedEnv
 from torchrl.modules import MLP, AdditiveGaussianModule, EGreedyModule, TanhModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate
 from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
 from torchrl.record.loggers import Logger, get_logger
-from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from torchrl_ebp.energy import check_energy_params
 from torchrl_ebp.her import goal_steps, uniforms
 from torchrl_ebp.normalizers import RunningNormalizer
 from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
-from torchrl_ebp.transforms import TrajectoryEnergy
 
 CONFIG_DIR = Path(__file__).parent / "config"
 CHECKPOINT = "checkpoint.pt"
@@ -98,51 +76,27 @@ def seed_everything(seed: int) -> None:
 # -----------
 
 
-def make_env(env_id: str, energy: dict) -> TransformedEnv:
-    """``GymEnv(env_id)`` with ``is_success`` read from the info dict, float32 goals and the
-    streaming trajectory energy (``("next", "transition_energy")``,
-    ``("next", "trajectory_energy")``).
-
-    Module-level (and called through ``functools.partial``) so that collector workers can
-    unpickle it. Simulator problems (no mujoco, a broken GL backend) raise with a hint.
-    """
-    import gymnasium
-
-    try:
-        import gymnasium_robotics
-
-        gymnasium.register_envs(gymnasium_robotics)
-        env = GymEnv(env_id)
-    except gymnasium.error.DependencyNotInstalled as err:
-        raise RuntimeError(f"{env_id} needs MuJoCo: {err}. {INSTALL_HINT}") from err
-    except ModuleNotFoundError as err:
-        if err.name != "mujoco":
-            raise
-        raise RuntimeError(
-            f"{env_id} needs MuJoCo, which is not installed. {INSTALL_HINT}"
-        ) from err
-    except gymnasium.error.Error as err:
-        raise ValueError(
-            f"env.id={env_id!r}: {err}. The presets are env={{{','.join(presets('env'))}}}."
-        ) from err
-    except Exception as err:
-        gl = os.environ.get("MUJOCO_GL")
-        if gl is not None or "GL" in str(err):
-            raise RuntimeError(
-                f"{env_id}: {type(err).__name__}: {err}. {GL_HINT.format(gl=gl)}"
-            ) from err
-        raise
-    env.set_info_dict_reader(default_info_dict_reader(["is_success"]))
-    return TransformedEnv(env, Compose(DoubleToFloat(), TrajectoryEnergy(**energy)))
-
-
 def env_maker(env_cfg: DictConfig) -> Callable[[], TransformedEnv]:
-    """A picklable ``make_env`` for the preset ``env_cfg``."""
-    return functools.partial(make_env, env_cfg.id, OmegaConf.to_container(env_cfg.energy))
+    """A picklable :func:`~torchrl_ebp.envs.make_goal_env` for the preset ``env_cfg``.
+
+    Collector processes and Ray actors unpickle it, so it refers to the package only.
+    """
+    return functools.partial(make_goal_env, env_cfg.id, OmegaConf.to_container(env_cfg.energy))
+
+
+def make_env(env_cfg: DictConfig) -> TransformedEnv:
+    """The preset's env in this process; an unknown ``env.id`` lists the presets."""
+    try:
+        return env_maker(env_cfg)()
+    except UnknownEnvError as err:
+        raise ValueError(
+            f"env.id={env_cfg.id!r}: {err.__cause__}. "
+            f"The presets are env={{{','.join(presets('env'))}}}."
+        ) from err
 
 
 def gym_env(env: TransformedEnv):
-    """The unwrapped gymnasium env inside ``make_env``'s env."""
+    """The unwrapped gymnasium env inside ``make_goal_env``'s env."""
     return env.base_env._env.unwrapped
 
 
@@ -212,82 +166,8 @@ def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> 
 
 
 # ====================================================================
-# Collectors and replay buffer
-# ----------------------------
-
-
-def make_collector(
-    cfg: DictConfig,
-    policy: TensorDictModule,
-    *,
-    episodes: int,
-    deterministic: bool,
-    device: torch.device,
-) -> Collector | MultiSyncCollector:
-    """Yields ``episodes`` whole episodes per worker per batch, flat ``[workers·episodes·T]``.
-
-    Episodes never end early in these tasks (they are truncated at ``T``), so a batch of
-    ``episodes·T`` frames per worker is exactly ``episodes`` whole episodes; the first and every
-    following batch start on a reset. ``num_workers > 1`` runs one env per process.
-    """
-    kwargs = dict(
-        frames_per_batch=episodes * cfg.env.horizon * cfg.collector.num_workers,
-        total_frames=-1,
-        exploration_type=ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM,
-        env_device="cpu",
-        policy_device=device,
-        storing_device="cpu",
-        auto_register_policy_transforms=False,  # the policy needs no InitTracker
-    )
-    make = env_maker(cfg.env)
-    if cfg.collector.num_workers == 1:
-        return Collector(make, policy, **kwargs)
-    return MultiSyncCollector(
-        [make] * cfg.collector.num_workers,
-        policy,
-        cat_results=-1,
-        num_threads=cfg.threads,  # of this process; each worker gets one
-        weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-        **kwargs,
-    )
-
-
-def shutdown(*collectors: Collector | MultiSyncCollector) -> None:
-    """Stops the collectors and their weight-sync schemes.
-
-    TorchRL 0.15's ``collector.shutdown()`` leaves the schemes to their ``__del__``; the one of
-    a multi-process collector whose weights were never sent (an evaluator stopped by Ctrl-C
-    before its first epoch ended) then blocks the interpreter's exit, so they are shut here.
-    """
-    for collector in collectors:
-        collector.shutdown()
-        for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
-            scheme.shutdown()
-
-
-def check_episodes(batch: TensorDictBase, episodes: int) -> None:
-    """``batch`` ``[E·T]`` must hold ``episodes`` whole episodes (done exactly at their ends)."""
-    done = batch["next", "done"].reshape(-1)
-    if int(done.sum()) != episodes or not bool(done[-1]):
-        raise RuntimeError(
-            f"the collector returned {int(done.sum())} episode ends where {episodes} whole "
-            "episodes were expected: env.horizon must equal the env's max_episode_steps and the "
-            "task must not terminate early."
-        )
-
-
-def number_episodes(batch: TensorDictBase, first_id: int) -> TensorDictBase:
-    """Sets ``("collector", "traj_ids")`` ``[E·T]`` to ``first_id, first_id + 1, …`` per episode.
-
-    Multi-process collectors hand out ids in the order the workers happen to finish; the
-    samplers group steps by these ids, so ids from the run's episode counter keep runs (and
-    resumed runs) reproducible.
-    """
-    done = batch["next", "done"].reshape(-1)
-    first = torch.ones_like(done)
-    first[1:] = done[:-1]
-    batch["collector", "traj_ids"] = first_id + first.long().cumsum(0) - 1
-    return batch
+# Replay buffer and schedule
+# --------------------------
 
 
 def make_replay_buffer(cfg: DictConfig, reward_fn: Callable) -> TensorDictReplayBuffer:
@@ -320,9 +200,19 @@ def make_replay_buffer(cfg: DictConfig, reward_fn: Callable) -> TensorDictReplay
     )
 
 
+def updates_per_cycle(cfg: DictConfig) -> int:
+    """DDPG updates per cycle: ``batches`` per worker (each of the authors' workers ran 40 a
+    cycle, SPEC §4), or ``collector.utd_ratio`` × the cycle's env steps when that is set."""
+    workers = cfg.collector.num_workers
+    if cfg.collector.utd_ratio is None:
+        return cfg.batches * workers
+    steps = workers * cfg.episodes_per_cycle * cfg.env.horizon
+    return max(1, round(cfg.collector.utd_ratio * steps))
+
+
 def per_beta(cfg: DictConfig, updates: int) -> float:
     """PER's importance exponent, linear from ``beta_init`` to ``beta_final`` over the run."""
-    total = cfg.epochs * cfg.cycles * cfg.batches
+    total = cfg.epochs * cfg.cycles * updates_per_cycle(cfg)
     frac = min(1.0, updates / total)
     return cfg.sampler.beta_init + frac * (cfg.sampler.beta_final - cfg.sampler.beta_init)
 

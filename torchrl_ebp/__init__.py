@@ -1,5 +1,9 @@
 """Energy-Based Prioritization of hindsight experience (Zhao & Tresp, CoRL 2018) for TorchRL."""
 
+# first: it checks MuJoCo before torchrl imports it (an install or GL problem gets a hint)
+from torchrl_ebp.envs import make_goal_env
+
+# isort: split
 from torchrl_ebp.energy import quaternion_to_euler, trajectory_energy, transition_energy
 from torchrl_ebp.presets import energy_preset
 from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
@@ -12,6 +16,7 @@ __all__ = [
     "HERPrioritizedSampler",
     "TrajectoryEnergy",
     "energy_preset",
+    "make_goal_env",
     "quaternion_to_euler",
     "trajectory_energy",
     "transition_energy",

@@ -25,7 +25,16 @@ batch_size: 256
 buffer_size: 1000000      # transitions
 
 collector:
-  num_workers: 1          # one env per worker; > 1 uses MultiSyncCollector (the authors ran 19)
+  num_workers: 1          # envs stepping in parallel, one per worker (the authors ran 19)
+  backend: local          # local: in-process (1 worker) or MultiSyncCollector processes;
+                          # ray: TorchRL's RayCollector actors (pip install -e '.[ray]'), see ray:
+  utd_ratio: null         # DDPG updates per env step; null: `batches` per cycle per worker (SPEC §4)
+
+ray:                      # collector.backend=ray only; the learner and buffer stay in this process
+  address: null           # null: start a local Ray instance; auto: join `ray start --head` of this
+                          # machine (or RAY_ADDRESS); host:port: join that head node
+  connect_timeout_s: 30   # fail, naming the address, if it does not answer within this time
+  cpus_per_worker: 1      # Ray CPUs each training worker reserves (test workers reserve none)
 
 her:
   strategy: future        # future | final | episode | random
@@ -68,6 +77,8 @@ hydra:
 
         python recipes/ddpg_her_ebp.py env=fetch_push sampler=ebp seed=1
         python recipes/ddpg_her_ebp.py env=fetch_reach epochs=5 cycles=10 collector.num_workers=2
+        python recipes/ddpg_her_ebp.py env=fetch_push collector.backend=ray ray.address=auto \
+            collector.num_workers=19
         python recipes/ddpg_her_ebp.py resume=runs/fetch_push/ebp/seed1 epochs=100
         python recipes/plot.py runs/fetch_push/ebp/seed* -o curves.png
 

@@ -1,0 +1,252 @@
+"""Collection workers (recipes/workers.py): local worker processes and Ray actors.
+
+- Real worker data (2 processes, 2 Ray actors), also interleaved step by step, stays apart in
+  the sampler: every stored trajectory is one worker's episode, and HER goals come from it.
+- The workers act with the learner's current weights.
+- ``collector.backend=ray`` end to end on a local Ray cluster that this module starts (loopback,
+  2 CPUs): the same logs as the local backend, and the run leaves the cluster as it found it.
+- A worker that dies is named, with the env, and the run stops with a checkpoint; an address
+  that does not answer fails within its timeout, naming it; no Ray gives an install hint.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from test_recipe import RECIPE, ROOT, TINY, checkpoint, compose, run
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_ebp import EnergyPrioritizedSampler
+from torchrl_ebp.rewards import fetch_reward
+
+sys.path.insert(0, str(ROOT / "recipes"))
+import utils  # noqa: E402
+import workers  # noqa: E402
+
+ray = pytest.importorskip("ray", reason="the [ray] extra is not installed")
+T = 50  # FetchReach horizon
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """A local 2-CPU Ray cluster on loopback; yields its address (host:port)."""
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        object_store_memory=200 * 2**20,
+        _node_ip_address="127.0.0.1",
+    )
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+
+
+def config(*overrides: str):
+    return compose("env=fetch_reach", "collector.num_workers=2", *overrides)
+
+
+def collector_for(cfg, deterministic: bool):
+    env = utils.make_env(cfg.env)
+    actor, _, exploration, _ = utils.make_agent(cfg, env, torch.device("cpu"))
+    env.close()
+    policy = actor if deterministic else exploration
+    collector = workers.make_collector(
+        cfg, policy, episodes=2, deterministic=deterministic, device=torch.device("cpu")
+    )
+    return collector, actor
+
+
+def steps_by_worker(batch):
+    """``[2·E·T]`` worker-contiguous frames -> interleaved step by step, as a ``ParallelEnv``
+    flattened in time order would give them."""
+    return batch.reshape(2, -1).transpose(0, 1).reshape(-1)
+
+
+def check_trajectories_stay_apart(rb, episodes: int):
+    """Every stored trajectory is one whole episode of one worker; HER goals come from it."""
+    index = rb.sampler.trajectory_index
+    rows = index.sampleable()
+    assert rows.numel() == episodes
+    assert bool((index.length[rows] == T).all())
+    slots = index.record_slots[rows, :T]  # [episodes, T]
+    data = rb.storage[slots.reshape(-1)].reshape(episodes, T)
+    # each step continues the previous one: the steps of two workers never mix
+    assert torch.equal(data["next", "observation"][:, :-1], data["observation"][:, 1:])
+    assert bool((data["collector", "traj_ids"] == data["collector", "traj_ids"][:, :1]).all())
+    assert bool(data["next", "done"][:, -1].all()) and not bool(data["next", "done"][:, :-1].any())
+
+    batch = rb.sample(4096)
+    record, step = index.slot_record[batch["index"]], index.slot_step[batch["index"]]
+    position = (rows.unsqueeze(0) == record.unsqueeze(1)).float().argmax(1)  # [B] into rows
+    future = data["next", "achieved_goal"][position]  # [B, T, 3]: goals of its own trajectory
+    match = (future == batch["desired_goal"].unsqueeze(1)).all(-1)  # [B, T]
+    later = torch.arange(T).unsqueeze(0) >= step.unsqueeze(1)
+    relabeled = batch["her_relabeled"].reshape(-1)
+    assert relabeled.any() and bool((match & later).any(1)[relabeled].all())
+
+
+def buffer():
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(10_000),
+        sampler=EnergyPrioritizedSampler(reward_fn=fetch_reward, strategy="future"),
+    )
+
+
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_workers_episodes_stay_apart_and_use_the_current_weights(backend, request):
+    """2 workers, 2 batches of 2 episodes each: stored in the recipe's layout and interleaved
+    step by step, every trajectory in the sampler is one worker's episode. The test
+    collector's actions are the learner's actor on the observations, after its weights
+    changed."""
+    overrides = []
+    if backend == "ray":
+        request.getfixturevalue("ray_cluster")
+        overrides = ["collector.backend=ray"]
+    cfg = config(*overrides)
+    collector, actor = collector_for(cfg, deterministic=True)  # no Ray CPUs reserved
+    try:
+        batches = iter(collector)
+        recipe_layout, interleaved = buffer(), buffer()
+        for k in range(2):
+            with torch.no_grad():
+                for p in actor.parameters():
+                    p.add_(0.05 * torch.randn_like(p))
+            batch = workers.collect(
+                collector, batches, seed=k, episodes=4, role="test", env_id=cfg.env.id
+            )
+            assert torch.allclose(actor(batch.clone())["action"], batch["action"], atol=1e-6)
+            # Ray actors number their episodes each from 0, so ids come from the run's counter
+            batch = workers.number_episodes(batch, first_id=4 * k)
+            recipe_layout.extend(batch)
+            interleaved.extend(steps_by_worker(batch))
+        check_trajectories_stay_apart(recipe_layout, episodes=8)
+        check_trajectories_stay_apart(interleaved, episodes=8)
+    finally:
+        collector.shutdown()
+
+
+def test_updates_per_cycle_scales_with_workers_or_follows_utd_ratio():
+    assert utils.updates_per_cycle(compose("collector.num_workers=1")) == 40
+    assert utils.updates_per_cycle(compose("collector.num_workers=3")) == 120  # SPEC §4, per worker
+    ratio = compose("env=fetch_reach", "collector.num_workers=2", "collector.utd_ratio=0.25")
+    assert utils.updates_per_cycle(ratio) == 50  # 0.25 x 2 workers x 2 episodes x 50 steps
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("collector.num_workers=0", "collector.num_workers=0"),
+        ("collector.backend=mpi", "collector.backend='mpi'"),
+        ("collector.utd_ratio=-1", "collector.utd_ratio=-1"),
+    ],
+)
+def test_bad_collector_keys_name_the_key(override, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        workers.check_collector_config(compose(override))
+
+
+# ---- Ray end to end --------------------------------------------------------------------------
+
+
+def csv_files(run_dir: Path) -> set[str]:
+    return {str(p.relative_to(run_dir)) for p in (run_dir / "scalars").rglob("*.csv")}
+
+
+def test_ray_backend_runs_the_recipe_and_leaves_the_cluster_as_it_was(tmp_path, ray_cluster):
+    args = ["env=fetch_reach", "epochs=1", "collector.num_workers=2", *TINY]
+    local, remote = tmp_path / "local", tmp_path / "ray"
+    assert run(*args, f"run_dir={local}").returncode == 0
+    out = run(*args, "collector.backend=ray", f"ray.address={ray_cluster}", f"run_dir={remote}")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert csv_files(remote) == csv_files(local)
+    assert (remote / "checkpoint.pt").is_file()
+    deadline = time.monotonic() + 30  # the run's actors are gone: all CPUs are free again
+    while ray.available_resources().get("CPU", 0) < 2 and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert ray.available_resources().get("CPU", 0) == 2
+
+
+# ---- faults -----------------------------------------------------------------------------------
+
+
+def start_and_kill_workers(args: list[str], find_workers) -> tuple[subprocess.Popen, str]:
+    """Starts the recipe, kills workers of it after its first cycle, returns the output."""
+    proc = subprocess.Popen(
+        [sys.executable, str(RECIPE), *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    seen = ""
+    while "| 1/" not in seen:  # the first cycle is done and checkpointable
+        chunk = proc.stdout.read(1)
+        assert chunk, f"the run ended before its first cycle: {seen[-2000:]}"
+        seen += chunk
+    for pid in find_workers(proc.pid):
+        os.kill(pid, signal.SIGKILL)
+    return proc, seen + proc.communicate(timeout=180)[0]
+
+
+def children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split()]
+
+
+def cmdline(pid: int) -> str:
+    return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+
+
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_a_dead_worker_is_named_and_the_run_stops_with_a_checkpoint(tmp_path, backend, request):
+    run_dir = tmp_path / "run"
+    args = ["env=fetch_reach", "epochs=2", "cycles=50", "batches=2", "eval_episodes=2"]
+    args += ["buffer_size=20000", "collector.num_workers=2", f"run_dir={run_dir}"]
+    if backend == "ray":
+        args += ["collector.backend=ray", f"ray.address={request.getfixturevalue('ray_cluster')}"]
+
+        def find_workers(pid):  # every actor of the run (Ray may reuse older worker processes)
+            out = subprocess.run(["pgrep", "-f", "ray::Collector"], capture_output=True, text=True)
+            return [int(p) for p in out.stdout.split()]
+    else:
+
+        def find_workers(pid):  # processes are spawned in order: training 0, 1, test 0, 1
+            spawned = [c for c in children(pid) if "spawn_main" in cmdline(c)]
+            return [spawned[1]]
+
+    proc, output = start_and_kill_workers(args, find_workers)
+    assert proc.returncode == 1, output[-3000:]
+    assert "training collector: worker" in output and "died while running FetchReach-v4" in output
+    if backend == "local":
+        assert "training collector: worker 1 (pid" in output and "exit code -9" in output
+    assert f"continue with resume={run_dir}" in output
+    state = checkpoint(run_dir)["progress"]
+    assert state["epoch"] == 0 and state["cycle"] >= 1
+
+
+def test_an_unreachable_ray_address_fails_within_its_timeout():
+    address = "ray.address=10.255.255.1:6379"  # this sandbox's proxy accepts any TCP connect
+    cfg = compose("collector.backend=ray", address, "ray.connect_timeout_s=2")
+    start = time.monotonic()
+    with pytest.raises(ConnectionError, match=r"ray.address='10.255.255.1:6379'"):
+        workers.connect_ray(cfg)
+    assert time.monotonic() - start < 10
+    with pytest.raises(ConnectionError, match=r"ray.address='127.0.0.1:1'.*ray start --head"):
+        workers.connect_ray(compose("collector.backend=ray", "ray.address=127.0.0.1:1"))
+    with pytest.raises(ValueError, match="ray.address='nohost'.*host:port"):
+        workers.connect_ray(compose("collector.backend=ray", "ray.address=nohost"))
+
+
+def test_ray_backend_without_ray_gives_an_install_hint(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(RuntimeError, match=r"pip install -e '\.\[ray\]'"):
+        workers.connect_ray(compose("collector.backend=ray"))

@@ -1,0 +1,85 @@
+"""The TorchRL env of a gymnasium-robotics goal task, with the streaming trajectory energy.
+
+It lives in the package, not in a recipe, because collector workers rebuild the env from a
+pickled ``functools.partial(make_goal_env, ...)``: processes of ``MultiSyncCollector`` and Ray
+actors on other machines can import ``torchrl_ebp`` (installed on every node), but not a
+recipe's script folder.
+"""
+
+# ruff: noqa: E402  (MuJoCo is imported before torchrl, see below)
+from __future__ import annotations
+
+import os
+
+__all__ = ["UnknownEnvError", "make_goal_env"]
+
+INSTALL_HINT = (
+    "install the simulator stack pinned in pyproject.toml: pip install 'mujoco>=3.3,<3.4' "
+    "gymnasium-robotics==1.4.2"
+)
+GL_HINT = (
+    "MuJoCo could not set up its OpenGL backend (MUJOCO_GL={gl!r}). Training renders nothing: "
+    "unset MUJOCO_GL, or install the backend's system libraries (egl: libegl1, osmesa: "
+    "libosmesa6; glfw needs a display)."
+)
+try:  # before torchrl, which imports MuJoCo too: a broken install or GL backend fails here
+    import mujoco  # noqa: F401
+except ModuleNotFoundError:
+    pass  # make_goal_env says that the tasks need it
+except Exception as err:
+    gl = os.environ.get("MUJOCO_GL")
+    raise RuntimeError(
+        f"MuJoCo failed to import: {type(err).__name__}: {err}. "
+        + (INSTALL_HINT if gl is None else GL_HINT.format(gl=gl))
+    ) from err
+
+from torchrl.envs import Compose, DoubleToFloat, GymEnv, TransformedEnv
+from torchrl.envs.libs.gym import default_info_dict_reader
+
+from torchrl_ebp.presets import energy_preset
+from torchrl_ebp.transforms import TrajectoryEnergy
+
+
+class UnknownEnvError(ValueError):
+    """``env_id`` is not a registered gymnasium env."""
+
+
+def make_goal_env(env_id: str, energy: dict | None = None) -> TransformedEnv:
+    """``GymEnv(env_id)`` with ``is_success`` read from the info dict, float32 entries and the
+    streaming trajectory energy (``("next", "transition_energy")``, ``("next",
+    "trajectory_energy")``, see :class:`~torchrl_ebp.TrajectoryEnergy`).
+
+    Args:
+        env_id: a gymnasium-robotics id, e.g. ``"FetchPush-v4"``.
+        energy: ``TrajectoryEnergy`` keyword arguments; defaults to ``energy_preset(env_id)``.
+
+    Simulator problems (no MuJoCo, a broken GL backend) raise ``RuntimeError`` with a hint; an
+    unknown id raises :class:`UnknownEnvError`.
+    """
+    import gymnasium
+
+    try:
+        import gymnasium_robotics
+
+        gymnasium.register_envs(gymnasium_robotics)
+        env = GymEnv(env_id)
+    except gymnasium.error.DependencyNotInstalled as err:
+        raise RuntimeError(f"{env_id} needs MuJoCo: {err}. {INSTALL_HINT}") from err
+    except ModuleNotFoundError as err:
+        if err.name != "mujoco":
+            raise
+        raise RuntimeError(
+            f"{env_id} needs MuJoCo, which is not installed. {INSTALL_HINT}"
+        ) from err
+    except gymnasium.error.Error as err:
+        raise UnknownEnvError(f"env_id={env_id!r}: {err}") from err
+    except Exception as err:
+        gl = os.environ.get("MUJOCO_GL")
+        if gl is not None or "GL" in str(err):
+            raise RuntimeError(
+                f"{env_id}: {type(err).__name__}: {err}. {GL_HINT.format(gl=gl)}"
+            ) from err
+        raise
+    env.set_info_dict_reader(default_info_dict_reader(["is_success"]))
+    energy = energy_preset(env_id, env) if energy is None else energy
+    return TransformedEnv(env, Compose(DoubleToFloat(), TrajectoryEnergy(**energy)))
