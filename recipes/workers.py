@@ -9,6 +9,7 @@ reported as :class:`WorkerFailure` (worker, env, exit code or node) instead of a
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -87,6 +88,7 @@ def make_collector(
     make = env_maker(cfg.env)
     if cfg.collector.backend == "ray":
         cpus = 0 if deterministic else cfg.ray.cpus_per_worker
+        _check_ray_room(cfg, workers * cpus)
         return RayCollector(
             [make] * workers,
             policy,
@@ -115,6 +117,20 @@ def make_collector(
     )
 
 
+def _check_ray_room(cfg: DictConfig, cpus: float) -> None:
+    """Ray would wait forever for actors that do not fit: fail instead, naming the keys."""
+    import ray
+
+    free = ray.available_resources().get("CPU", 0.0)
+    if free < cpus:
+        raise RuntimeError(
+            f"collector.num_workers={cfg.collector.num_workers} x ray.cpus_per_worker="
+            f"{cfg.ray.cpus_per_worker} needs {cpus:g} free Ray CPUs, but the cluster at "
+            f"ray.address={cfg.ray.address} has {free:g}: add nodes (`ray start --address=...`), "
+            "or lower either key."
+        )
+
+
 @contextmanager
 def _deadline(seconds: float, what: str):
     """Raises ``TimeoutError(what)`` if the block runs longer than ``seconds`` (main thread)."""
@@ -132,13 +148,12 @@ def _deadline(seconds: float, what: str):
 
 
 def connect_ray(cfg: DictConfig) -> None:
-    """Starts or joins the Ray cluster of ``ray.address`` and checks that it has room.
+    """Starts or joins the Ray cluster of ``ray.address``.
 
     ``null`` starts a local instance with a CPU per training worker; ``auto`` joins the cluster
     that ``ray start --head`` started on this machine (or ``RAY_ADDRESS``); ``host:port`` joins
     that head. An address that does not answer within ``ray.connect_timeout_s`` fails with the
-    address in the message, and so does a cluster with fewer free CPUs than the workers need
-    (Ray would otherwise wait for them forever).
+    address in the message.
     """
     try:
         import ray
@@ -148,7 +163,7 @@ def connect_ray(cfg: DictConfig) -> None:
     need = cfg.collector.num_workers * cfg.ray.cpus_per_worker
     init = dict(include_dashboard=False, log_to_driver=False, logging_level="warning")
     if address is None:
-        ray.init(num_cpus=max(need, 1), **init)
+        ray.init(num_cpus=max(math.ceil(need), 1), **init)
     else:
         if address != "auto":
             host, _, port = str(address).rpartition(":")
@@ -175,15 +190,6 @@ def connect_ray(cfg: DictConfig) -> None:
                 "there? Start one with `ray start --head`, or set ray.address=null for a local "
                 "instance."
             ) from err
-    free = ray.available_resources().get("CPU", 0.0)
-    if free < need:
-        ray.shutdown()
-        raise RuntimeError(
-            f"collector.num_workers={cfg.collector.num_workers} x ray.cpus_per_worker="
-            f"{cfg.ray.cpus_per_worker} needs {need} free Ray CPUs, but the cluster at "
-            f"{address or 'a local instance'} has {free:g}: add nodes (`ray start "
-            "--address=...`), or lower either key."
-        )
 
 
 def shutdown(*collectors: AnyCollector) -> None:

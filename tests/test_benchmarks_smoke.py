@@ -101,3 +101,20 @@ def test_training_overhead_quick_writes_its_schema(tmp_path):
     assert [t["name"] for t in report["targets"]] == [
         "ebp_epoch_time_vs_uniform", "recipe_env_steps_per_s_vs_sb3", "recipe_updates_per_s_vs_sb3"]
     assert all(t["status"] in {"PASS", "MISS"} for t in report["targets"])
+
+
+def test_collector_scaling_quick_writes_its_schema(tmp_path):
+    script = SCRIPT.parent / "collector_scaling.py"
+    proc = subprocess.run([sys.executable, str(script), "--quick", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    report = json.loads((tmp_path / "collector_scaling.json").read_text())
+    assert report["meta"]["quick"] is True and report["meta"]["versions"]["torchrl"]
+    results = report["results"]
+    assert {"local_1", "local_2", "parallel_env_2", "ray_1", "ray_2"} == set(results)
+    for name, record in results.items():
+        if "skipped" in record:
+            assert name.startswith("ray") and record["skipped"]
+            continue
+        assert record["env_steps_per_s"] > 0 and record["ratio_to_local_1"] > 0
+        assert record["env_steps_per_cycle"] == record["workers"] * 50  # 1 FetchReach episode

@@ -175,6 +175,12 @@ def test_ray_backend_runs_the_recipe_and_leaves_the_cluster_as_it_was(tmp_path, 
     assert ray.available_resources().get("CPU", 0) == 2
 
 
+def test_ray_workers_that_do_not_fit_the_cluster_fail_instead_of_waiting(ray_cluster):
+    cfg = config("collector.backend=ray", "collector.num_workers=3")
+    with pytest.raises(RuntimeError, match="needs 3 free Ray CPUs.*has 2"):
+        collector_for(cfg, deterministic=False)
+
+
 # ---- faults -----------------------------------------------------------------------------------
 
 

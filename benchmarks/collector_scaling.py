@@ -1,0 +1,216 @@
+"""Env steps/s of the recipe's collection with 1 and 2 workers: local processes, one
+``ParallelEnv``, and Ray actors.
+
+Usage::
+
+    .venv/bin/python benchmarks/collector_scaling.py                 # FetchPush, 20 timed cycles
+    .venv/bin/python benchmarks/collector_scaling.py --quick --out /tmp/bench   # CI smoke size
+
+Setups (all alive in one process run, the recipe's untrained exploration policy, CPU):
+
+- ``local_1``: ``Collector`` over one env in this process (``collector.num_workers=1``);
+- ``local_2``: ``MultiSyncCollector``, one env per worker process (``collector.num_workers=2``);
+- ``parallel_env_2``: one ``Collector`` over ``ParallelEnv(2)`` (the alternative the recipe
+  could have used for ``num_workers=2``);
+- ``ray_1``, ``ray_2``: ``RayCollector`` actors on a local Ray instance
+  (``collector.backend=ray``), when Ray is installed.
+
+A cycle is the recipe's collection step, ``workers.collect``: weights sent to the workers,
+seeded reset, ``episodes_per_cycle`` whole episodes per worker. Cycles are interleaved round
+robin over the setups (the first rotating each cycle), after one untimed warm-up cycle each;
+env steps/s = env steps of a cycle / its median time. Speed is reported, never asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+import torch  # noqa: E402
+import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before torchrl)
+import workers  # noqa: E402  (recipes/workers.py)
+from hydra import compose, initialize_config_dir  # noqa: E402
+from machine import machine_info  # noqa: E402
+from torchrl.collectors import Collector  # noqa: E402
+from torchrl.envs import ParallelEnv  # noqa: E402
+from torchrl.envs.utils import ExplorationType  # noqa: E402
+
+FULL = dict(env="fetch_push", cycles=20, episodes_per_cycle=2)
+QUICK = dict(env="fetch_reach", cycles=2, episodes_per_cycle=1)
+
+
+def config(env: str, episodes: int, workers_: int, backend: str = "local", cpus: float = 1):
+    overrides = [
+        f"ray.cpus_per_worker={cpus}",
+        f"env={env}",
+        f"episodes_per_cycle={episodes}",
+        f"collector.num_workers={workers_}",
+        f"collector.backend={backend}",
+        "device=cpu",
+        "threads=1",
+    ]
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        return compose(config_name="config", overrides=overrides)
+
+
+def parallel_env_collector(cfg, policy):
+    """``Collector(ParallelEnv(N))`` with the recipe's collector settings."""
+    n = cfg.collector.num_workers
+    return Collector(
+        ParallelEnv(n, recipe.env_maker(cfg.env)),
+        policy,
+        frames_per_batch=n * cfg.episodes_per_cycle * cfg.env.horizon,
+        total_frames=-1,
+        exploration_type=ExplorationType.RANDOM,
+        env_device="cpu",
+        policy_device="cpu",
+        storing_device="cpu",
+        auto_register_policy_transforms=False,
+    )
+
+
+class Setup:
+    def __init__(self, name: str, cfg, build):
+        self.name, self.cfg = name, cfg
+        env = recipe.make_env(cfg.env)
+        _, _, policy, _ = recipe.make_agent(cfg, env, torch.device("cpu"))
+        env.close()
+        self.collector = build(cfg, policy)
+        self.batches = iter(self.collector)
+        self.episodes = cfg.collector.num_workers * cfg.episodes_per_cycle
+        self.times: list[float] = []
+        self.cycles = 0
+
+    def cycle(self, timed: bool) -> None:
+        t0 = time.perf_counter()
+        batch = workers.collect(
+            self.collector,
+            self.batches,
+            seed=self.cycles,
+            episodes=self.episodes,
+            role="training",
+            env_id=self.cfg.env.id,
+        )
+        seconds = time.perf_counter() - t0
+        self.cycles += 1
+        if timed:
+            self.times.append(seconds)
+        self.steps = batch.numel()
+
+    def record(self) -> dict:
+        median = statistics.median(self.times)
+        return {
+            "workers": self.cfg.collector.num_workers,
+            "env_steps_per_cycle": self.steps,
+            "median_cycle_s": median,
+            "cycle_s": self.times,
+            "env_steps_per_s": self.steps / median,
+        }
+
+
+def recipe_collector(cfg, policy):
+    """The recipe's own training collector (``workers.make_collector``)."""
+    cpu = torch.device("cpu")
+    return workers.make_collector(
+        cfg, policy, episodes=cfg.episodes_per_cycle, deterministic=False, device=cpu
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="tiny CI size")
+    parser.add_argument("--cycles", type=int, help="timed cycles per setup")
+    parser.add_argument("--no-ray", action="store_true", help="skip the Ray setups")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    args = parser.parse_args()
+    sched = dict(QUICK if args.quick else FULL)
+    if args.cycles:
+        sched["cycles"] = args.cycles
+    torch.set_num_threads(1)
+    env, episodes = sched["env"], sched["episodes_per_cycle"]
+
+    plan = [
+        ("local_1", config(env, episodes, 1), recipe_collector),
+        ("local_2", config(env, episodes, 2), recipe_collector),
+        ("parallel_env_2", config(env, episodes, 2), parallel_env_collector),
+    ]
+    skipped = {}
+    try:
+        import ray  # noqa: F401
+
+        workers.connect_ray(config(env, episodes, 2, "ray"))  # a local instance with 2 CPUs
+        plan += [  # both Ray setups share it (Ray CPUs only schedule actors)
+            ("ray_1", config(env, episodes, 1, "ray", cpus=0.5), recipe_collector),
+            ("ray_2", config(env, episodes, 2, "ray", cpus=0.5), recipe_collector),
+        ]
+    except ModuleNotFoundError:
+        skipped = {"ray_1": "ray is not installed", "ray_2": "ray is not installed"}
+    if args.no_ray:
+        plan = [p for p in plan if not p[0].startswith("ray")]
+        skipped = {"ray_1": "--no-ray", "ray_2": "--no-ray"}
+
+    load_before, start = list(os.getloadavg()), time.perf_counter()
+    setups = [Setup(name, cfg, build) for name, cfg, build in plan]
+    try:
+        for setup in setups:
+            setup.cycle(timed=False)
+        for k in range(sched["cycles"]):
+            for setup in setups[k % len(setups) :] + setups[: k % len(setups)]:
+                setup.cycle(timed=True)
+    finally:
+        workers.shutdown(*(setup.collector for setup in setups))
+
+    results = {setup.name: setup.record() for setup in setups}
+    base = results["local_1"]["env_steps_per_s"]
+    for record in results.values():
+        record["ratio_to_local_1"] = record["env_steps_per_s"] / base
+    results.update({name: {"skipped": why} for name, why in skipped.items()})
+    report = {
+        "meta": {
+            **machine_info(),
+            "device": "cpu",
+            "load_avg_before": load_before,
+            "load_avg_after": list(os.getloadavg()),
+            "wall_s": time.perf_counter() - start,
+            "quick": args.quick,
+        },
+        "schedule": {
+            **sched,
+            "env_id": setups[0].cfg.env.id,
+            "horizon": setups[0].cfg.env.horizon,
+            "cycle": "workers.collect: weights to the workers, seeded reset, "
+            "episodes_per_cycle whole episodes per worker",
+            "interleave": "round robin over the setups, first rotating each cycle; one "
+            "untimed warm-up cycle each",
+        },
+        "results": results,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "collector_scaling.json").write_text(json.dumps(report, indent=2) + "\n")
+    print(
+        f"\n{report['schedule']['env_id']}: {sched['cycles']} timed cycles of "
+        f"{episodes} episode(s) per worker, cpu={report['meta']['cpu_model']}, load "
+        f"{load_before[0]:.2f} -> {report['meta']['load_avg_after'][0]:.2f}"
+    )
+    print(f"{'setup':16} {'workers':>7} {'median cycle s':>14} {'env steps/s':>11} {'vs 1':>6}")
+    for name, record in results.items():
+        if "skipped" in record:
+            print(f"{name:16} skipped: {record['skipped']}")
+            continue
+        print(
+            f"{name:16} {record['workers']:>7} {record['median_cycle_s']:>14.3f} "
+            f"{record['env_steps_per_s']:>11.0f} {record['ratio_to_local_1']:>6.2f}"
+        )
+    print(f"wrote {args.out / 'collector_scaling.json'}")
+
+
+if __name__ == "__main__":
+    main()
