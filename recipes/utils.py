@@ -43,8 +43,10 @@ from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
 
 CONFIG_DIR = Path(__file__).parent / "config"
 CHECKPOINT = "checkpoint.pt"
-# Keys a resumed run may change; everything else must match the checkpoint's config.
+# Keys (and groups) a resumed run may change; everything else must match the checkpoint's config.
+# Where the workers run is among them: a run started locally may continue on a Ray cluster.
 RESUMABLE_KEYS = ("resume", "run_dir", "epochs", "device", "threads", "analysis")
+RESUMABLE_KEYS += ("collector.backend", "ray")
 
 
 def presets(group: str) -> list[str]:
@@ -585,7 +587,7 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
     diff = [
         f"{key}: {saved_value!r} (checkpoint) != {now_value!r} (now)"
         for key, saved_value, now_value in _flat_diff(saved, now)
-        if key.split(".")[0] not in RESUMABLE_KEYS
+        if not any(key == k or key.startswith(f"{k}.") for k in RESUMABLE_KEYS)
     ]
     if diff:
         raise ValueError(

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_recipe import RECIPE, ROOT, TINY, checkpoint, compose, run
+from test_recipe import RECIPE, ROOT, TINY, checkpoint, compose, run, scalar
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_ebp import EnergyPrioritizedSampler
@@ -162,6 +162,7 @@ def csv_files(run_dir: Path) -> set[str]:
 
 
 def test_ray_backend_runs_the_recipe_and_leaves_the_cluster_as_it_was(tmp_path, ray_cluster):
+    """The same logs as the local backend; a local run resumes on Ray; no actor is left."""
     args = ["env=fetch_reach", "epochs=1", "collector.num_workers=2", *TINY]
     local, remote = tmp_path / "local", tmp_path / "ray"
     assert run(*args, f"run_dir={local}").returncode == 0
@@ -169,6 +170,11 @@ def test_ray_backend_runs_the_recipe_and_leaves_the_cluster_as_it_was(tmp_path, 
     assert out.returncode == 0, out.stderr[-3000:]
     assert csv_files(remote) == csv_files(local)
     assert (remote / "checkpoint.pt").is_file()
+    # a run started locally continues on the cluster
+    on_ray = ["collector.backend=ray", f"ray.address={ray_cluster}", "epochs=2"]
+    resumed = run(*(a for a in args if a != "epochs=1"), *on_ray, f"resume={local}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert [epoch for _, epoch in scalar(local, "progress/epoch")] == [1.0, 2.0]
     deadline = time.monotonic() + 30  # the run's actors are gone: all CPUs are free again
     while ray.available_resources().get("CPU", 0) < 2 and time.monotonic() < deadline:
         time.sleep(0.5)
