@@ -1,19 +1,23 @@
 """Curves and tables of the HER / HER+EBP / HER+PER comparison, from the committed logs alone.
 
-    python recipes/report.py [results] [-o results]
+    python recipes/report.py [results] [-o results] [--epochs 30]
 
 Reads ``results/<env>/<arm>/seed<k>/`` (written by ``recipes/experiments.py``) and writes,
 per env, ``<env>/curves.png`` (test success against env steps, mean ± std over seeds) and
 ``<env>/report.md``, and prints the tables:
 
-- final success (at the last epoch every seed of the env reached) and best success;
+- final success (the mean curve at the last env-step count every seed of the arm reached,
+  which is given beside it) and best success (mean over seeds of each seed's best);
 - success at equal env steps (the last env-step count every run of the env reached);
 - sample efficiency (the paper's measure): env steps uniform HER needs to reach its final
-  success, divided by the env steps the arm needs to reach it (on the mean curves);
+  success, divided by the env steps the arm needs to reach it (on the mean curves); undefined
+  ("–") while HER's final success is 0, and "not reached" where the arm never gets there;
 - wall time per epoch and its ratio to uniform HER (the paper's Table 2);
 - Pearson r of trajectory energy vs mean |TD error| where runs logged ``analysis/energy_td_r``.
 
-Every seed that ran is in the means; runs that are partial or crashed are marked.
+Every seed that ran is in the means; runs that are partial or crashed are marked. With
+``--epochs N`` every run is compared over its first N epochs (a run that went on longer is cut
+there, and marked).
 """
 
 from __future__ import annotations
@@ -33,8 +37,9 @@ ARMS = ("uniform", "ebp", "per")
 LABELS = {"uniform": "HER", "ebp": "HER+EBP", "per": "HER+PER"}
 
 
-def load_runs(env_dir: Path) -> dict[str, list[dict]]:
-    """``{arm: [run]}``; a run holds its summary, success curve and per-epoch wall times."""
+def load_runs(env_dir: Path, epochs: int | None = None) -> dict[str, list[dict]]:
+    """``{arm: [run]}``; a run holds its status, success curve and per-epoch wall times, over
+    its first ``epochs`` epochs (all when ``None``)."""
     runs: dict[str, list[dict]] = {}
     for seed_dir in sorted(env_dir.glob("*/seed*")):
         if not (seed_dir / "scalars" / "test" / "success.csv").is_file():
@@ -43,9 +48,13 @@ def load_runs(env_dir: Path) -> dict[str, list[dict]]:
         _, wall = read_scalar(seed_dir, "time/wall")
         summary_path = seed_dir / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+        status = summary.get("status", "unknown")
+        if epochs is not None and len(steps) > epochs:  # ran on past the compared epochs
+            status = f"{status} ({len(steps)} epochs, cut to {epochs})"
+            steps, success, wall = steps[:epochs], success[:epochs], wall[:epochs]
         run = {
             "seed": seed_dir.name,
-            "status": summary.get("status", "unknown"),
+            "status": status,
             "steps": steps,
             "success": success,
             "epoch_s": np.diff(wall, prepend=0.0),
@@ -69,8 +78,8 @@ def steps_to_reach(grid: np.ndarray, curve: np.ndarray, level: float) -> float:
     return float(grid[reached[0]]) if reached.size else float("nan")
 
 
-def report_env(env_dir: Path, out_dir: Path) -> str:
-    runs = load_runs(env_dir)
+def report_env(env_dir: Path, out_dir: Path, epochs: int | None = None) -> str:
+    runs = load_runs(env_dir, epochs)
     if not runs:
         return ""
     arms = [arm for arm in ARMS if arm in runs] + sorted(set(runs) - set(ARMS))
@@ -98,7 +107,8 @@ def report_env(env_dir: Path, out_dir: Path) -> str:
         f"### {env_dir.name}",
         "",
         f"Equal env steps = {common:.0f}. Sample efficiency = env steps for HER to reach its "
-        f"final success ({base_final:.3f}) / env steps for the arm to reach it.",
+        f"final success ({base_final:.3f}) / env steps for the arm to reach it"
+        + (" (undefined while that is 0)." if not base_final > 0 else "."),
         "",
         "| arm | seeds (status) | final success | best success | success @ equal steps | "
         "sample efficiency vs HER | s / epoch | epoch time vs HER | energy-TD r |",
@@ -108,7 +118,13 @@ def report_env(env_dir: Path, out_dir: Path) -> str:
         grid, mean, std = curves[arm]
         best = np.mean([run["success"].max() for run in runs[arm]])
         at_common = [np.interp(common, run["steps"], run["success"]) for run in runs[arm]]
-        efficiency = base_steps / steps_to_reach(grid, mean, base_final)
+        reach = steps_to_reach(grid, mean, base_final)
+        if not base_final > 0:
+            efficiency = "–"
+        elif np.isnan(reach):
+            efficiency = "not reached"
+        else:
+            efficiency = f"{base_steps / reach:.2f}×"
         epoch_s = np.mean([np.median(run["epoch_s"]) for run in runs[arm]])
         statuses = ", ".join(f"{run['seed']} {run['status']}" for run in runs[arm])
         r_values = [run["energy_td_r"][1] for run in runs[arm] if "energy_td_r" in run]
@@ -116,10 +132,10 @@ def report_env(env_dir: Path, out_dir: Path) -> str:
         cells = [
             LABELS.get(arm, arm),
             f"{len(runs[arm])} ({statuses})",
-            f"{mean[-1]:.3f} ± {std[-1]:.3f}",
+            f"{mean[-1]:.3f} ± {std[-1]:.3f} @ {grid[-1]:.0f}",
             f"{best:.3f}",
             f"{np.mean(at_common):.3f} ± {np.std(at_common):.3f}",
-            f"{efficiency:.2f}×",
+            efficiency,
             f"{epoch_s:.1f}",
             f"{epoch_s / base_epoch:.2f}×",
             r,
@@ -136,10 +152,13 @@ def main() -> None:
     )
     parser.add_argument("results", nargs="?", type=Path, default=Path("results"))
     parser.add_argument("-o", "--out", type=Path, default=None, help="defaults to the results dir")
+    parser.add_argument(
+        "--epochs", type=int, default=None, help="compare the first N epochs of every run"
+    )
     args = parser.parse_args()
     out = args.out or args.results
     for env_dir in sorted(p for p in args.results.iterdir() if p.is_dir()):
-        print(report_env(env_dir, out))
+        print(report_env(env_dir, out, args.epochs))
 
 
 if __name__ == "__main__":

@@ -57,3 +57,45 @@ def test_runner_resumes_exports_and_report_reads_the_exports(tmp_path):
     assert "| HER | 1 (seed1 finished)" in report.stdout
     assert "| HER+EBP | 1 (seed1 finished)" in report.stdout
     assert (tmp_path / "results/fetch_reach/curves.png").stat().st_size > 0
+
+
+def fake_run(results: Path, arm: str, seed: int, success: list[float], status="finished"):
+    run = results / "push" / arm / f"seed{seed}"
+    for name, values in {
+        "test/success": success,
+        "time/wall": [10.0 * (k + 1) for k in range(len(success))],
+    }.items():
+        path = run / "scalars" / f"{name}.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(f"{1000 * (k + 1)},{v}\n" for k, v in enumerate(values)))
+    (run / "summary.json").write_text(json.dumps({"status": status}))
+
+
+def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tmp_path):
+    results = tmp_path / "results"
+    fake_run(results, "uniform", 1, [0.0, 0.0, 0.0])
+    fake_run(results, "ebp", 1, [0.0, 0.5, 0.5, 1.0])  # went on for a fourth epoch
+    fake_run(results, "per", 1, [0.0, 0.5], status="partial")
+
+    def report(*args):
+        out = subprocess.run(
+            [sys.executable, "recipes/report.py", str(results), *args],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert out.returncode == 0, out.stderr
+        return {line.split(" | ")[0]: line.split(" | ") for line in out.stdout.splitlines()}
+
+    rows = report("--epochs", "3")
+    assert rows["| HER+EBP"][1] == "1 (seed1 finished (4 epochs, cut to 3))"
+    assert rows["| HER+EBP"][2] == "0.500 ± 0.000 @ 3000" and rows["| HER+EBP"][3] == "0.500"
+    assert rows["| HER+PER"][1] == "1 (seed1 partial)"
+    assert rows["| HER"][5] == "–"  # HER's final success is 0: no sample-efficiency ratio
+    assert report()["| HER+EBP"][2] == "1.000 ± 0.000 @ 4000"
+
+    fake_run(results, "uniform", 1, [0.0, 0.0, 0.5])  # HER reaches its final 0.5 at 3000 steps
+    rows = report("--epochs", "3")
+    assert rows["| HER"][5] == "1.00×" and rows["| HER+EBP"][5] == "1.50×"  # at 2000 steps
+    assert rows["| HER+PER"][5] == "1.50×"
