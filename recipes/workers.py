@@ -87,6 +87,12 @@ def make_collector(
     )
     make = env_maker(cfg.env)
     if cfg.collector.backend == "ray":
+        if device.type != "cpu":  # RayCollector ships the policy module itself to the actors
+            raise ValueError(
+                f"collector.backend=ray needs the learner on the CPU (device=cpu), got "
+                f"device={device}: the Ray workers run a copy of the learner's policy on their "
+                "CPUs and take its weights from it. Use device=cpu, or backend=local."
+            )
         cpus = 0 if deterministic else cfg.ray.cpus_per_worker
         _check_ray_room(cfg, workers * cpus)
         return RayCollector(

@@ -187,6 +187,17 @@ def test_ray_workers_that_do_not_fit_the_cluster_fail_instead_of_waiting(ray_clu
         collector_for(cfg, deterministic=False)
 
 
+def test_ray_backend_refuses_a_learner_off_the_cpu():
+    cfg = config("collector.backend=ray")
+    env = utils.make_env(cfg.env)
+    actor, *_ = utils.make_agent(cfg, env, torch.device("cpu"))
+    env.close()
+    with pytest.raises(ValueError, match="needs the learner on the CPU"):
+        workers.make_collector(
+            cfg, actor, episodes=1, deterministic=True, device=torch.device("cuda")
+        )
+
+
 # ---- faults -----------------------------------------------------------------------------------
 
 
