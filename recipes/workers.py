@@ -330,7 +330,10 @@ def _failure_message(
     err: BaseException | None = None,
 ) -> str:
     where = "Ray" if isinstance(collector, RayCollector) else f"host {os.uname().nodename}"
-    detail = "" if err is None else f": {type(err).__name__}: {str(err).splitlines()[0]}"
+    detail = ""
+    if err is not None:  # with its first line (an EOFError of a closed pipe has none)
+        first = str(err).splitlines()[:1]
+        detail = f": {type(err).__name__}" + "".join(f": {line}" for line in first)
     detail = detail.rstrip(".")  # the caller ends the sentence
     return f"{role} collector: {', '.join(dead)} died while running {env_id} on {where}{detail}"
 
