@@ -1,6 +1,8 @@
 """Run the paper's comparison (HER vs HER+EBP vs HER+PER) as resumable background jobs.
 
     python recipes/experiments.py --env fetch_push --arms uniform ebp per --seeds 1 2 3 --epochs 30
+    python recipes/experiments.py --env fetch_push fetch_pick_and_place hand_egg \
+        --epochs fetch_push=30 fetch_pick_and_place=50 hand_egg=10   # epochs per env
     python recipes/experiments.py --export        # only copy the logs of every run to results/
 
 Each job is ``ddpg_her_ebp.py env=<env> sampler=<arm> seed=<k> epochs=<n>`` with its
@@ -178,6 +180,19 @@ def run(jobs: list[Job], parallel: int) -> int:
     return 1 if failures else 0
 
 
+def epochs_per_env(envs: list[str], values: list[str]) -> dict[str, int]:
+    """``["30"]`` -> 30 for every env; ``["fetch_push=30", "hand_egg=10"]`` -> per env."""
+    if len(values) == 1 and "=" not in values[0]:
+        return dict.fromkeys(envs, int(values[0]))
+    pairs = dict(value.split("=", 1) for value in values if "=" in value)
+    if len(pairs) != len(values) or set(pairs) != set(envs):
+        raise SystemExit(
+            f"--epochs {' '.join(values)}: give one number, or ENV=N for each of --env "
+            f"{' '.join(envs)}."
+        )
+    return {env: int(n) for env, n in pairs.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -185,7 +200,12 @@ def main() -> None:
     parser.add_argument("--env", nargs="+", default=["fetch_push"], help="env presets")
     parser.add_argument("--arms", nargs="+", default=["uniform", "ebp", "per"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
-    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument(
+        "--epochs",
+        nargs="+",
+        default=["30"],
+        help="epochs of every run (N), or per env (ENV=N ...)",
+    )
     parser.add_argument("--parallel", type=int, default=2)
     parser.add_argument("--export", action="store_true", help="only export every run in --runs")
     parser.add_argument(
@@ -204,8 +224,9 @@ def main() -> None:
             export(Job(env, arm, seed, epochs, runs=args.runs, results=args.results), "ok")
             print(f"exported: {env}/{arm}/seed{seed}")
         return
+    epochs = epochs_per_env(args.env, args.epochs)
     jobs = [
-        Job(env, arm, seed, args.epochs, args.overrides, args.runs.absolute(), args.results)
+        Job(env, arm, seed, epochs[env], args.overrides, args.runs.absolute(), args.results)
         for env in args.env
         for seed in args.seeds
         for arm in args.arms

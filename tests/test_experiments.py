@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["cycles=2", "batches=5", "eval_episodes=2", "buffer_size=10000"]
 
@@ -99,3 +101,16 @@ def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tm
     rows = report("--epochs", "3")
     assert rows["| HER"][5] == "1.00×" and rows["| HER+EBP"][5] == "1.50×"  # at 2000 steps
     assert rows["| HER+PER"][5] == "1.50×"
+
+
+def test_epochs_may_be_given_per_env():
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from experiments import epochs_per_env
+
+    assert epochs_per_env(["fetch_push", "hand_egg"], ["30"]) == {"fetch_push": 30, "hand_egg": 30}
+    assert epochs_per_env(["fetch_push", "hand_egg"], ["fetch_push=30", "hand_egg=10"]) == {
+        "fetch_push": 30,
+        "hand_egg": 10,
+    }
+    with pytest.raises(SystemExit, match="ENV=N for each of --env fetch_push hand_egg"):
+        epochs_per_env(["fetch_push", "hand_egg"], ["fetch_push=30"])
