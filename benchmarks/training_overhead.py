@@ -14,8 +14,9 @@ Arms (all in one process, CPU, one torch thread as the recipe):
   builders (``recipes/utils.py``) from its Hydra config (``hydra.compose`` with
   ``env=... sampler=...`` overrides), same seed, same schedule. A cycle is the recipe's cycle:
   ``episodes_per_cycle`` episodes collected, stored and fed to the normalisers (*collect*), then
-  ``batches`` updates, each ``rb.sample()`` (*sample*, PER's beta annealing included) and loss +
-  backward + Adam steps + PER's priority update (*update*), then the polyak update (*update*).
+  the recipe's ``updates_per_cycle`` (``batches`` with one worker) updates, each ``rb.sample()``
+  (*sample*, PER's beta annealing included) and loss + backward + Adam steps + PER's priority
+  update (*update*), then the polyak update (*update*).
   Test episodes, logging and checkpoints are not timed (not part of the training overhead).
 - ``sb3``: stable-baselines3 DDPG + ``HerReplayBuffer`` (future, n_sampled_goal=4) with the same
   nets (``net_arch=[256, 256, 256]``), batch, buffer size, lr, gamma, the same env steps and
@@ -104,6 +105,7 @@ class RecipeArm:
             device=self.device)
         self.batches = iter(self.collector)
         self.env_steps = self.updates = 0
+        self.updates_per_cycle = recipe.updates_per_cycle(cfg)  # as the recipe's loop
         self.times: dict[str, list[float]] = defaultdict(list)  # phase -> seconds per cycle
 
     def cycle(self, timed: bool = True) -> None:
@@ -119,7 +121,7 @@ class RecipeArm:
 
         sample = update = 0.0
         per = cfg.sampler.name == "per"
-        for _ in range(cfg.batches):
+        for _ in range(self.updates_per_cycle):
             t0 = time.perf_counter()
             if per:
                 rb.sampler.beta = recipe.per_beta(cfg, self.updates)
@@ -144,7 +146,7 @@ class RecipeArm:
                 self.times[phase].append(seconds)
             self.times["total"].append(collect + sample + update)
             self.times["env_steps"].append(episodes.numel())
-            self.times["updates"].append(cfg.batches)
+            self.times["updates"].append(self.updates_per_cycle)
 
     def close(self) -> None:
         workers.shutdown(self.collector)
@@ -175,7 +177,7 @@ class SB3Arm:
             tau=1.0 - cfg.optim.polyak,  # SB3 soft-updates after every gradient step
             gamma=cfg.env.gamma,
             train_freq=(cfg.episodes_per_cycle, "episode"),
-            gradient_steps=cfg.batches,
+            gradient_steps=recipe.updates_per_cycle(cfg),
             action_noise=NormalActionNoise(np.zeros(action_dim),
                                            cfg.exploration.noise_eps * max_u * np.ones(action_dim)),
             replay_buffer_class=HerReplayBuffer,
@@ -185,7 +187,7 @@ class SB3Arm:
             device="cpu",
             verbose=0,
         )
-        self.batches = cfg.batches
+        self.batches = recipe.updates_per_cycle(cfg)
         self.times: dict[str, list[float]] = defaultdict(list)
         self._current: dict[str, float] = {}
         for method in ("collect_rollouts", "train"):
@@ -297,7 +299,7 @@ def build_report(args, sched, arms, sb3, load_before, wall_s) -> dict:
             "horizon": cfg.env.horizon,
             "seed": args.seed,
             "env_steps_per_cycle": cfg.episodes_per_cycle * cfg.env.horizon,
-            "updates_per_cycle": cfg.batches,
+            "updates_per_cycle": arms[0].updates_per_cycle,
             "timed_cycles_per_arm": sched["epochs"] * sched["cycles"],
             "interleave": "cycle by cycle, round robin over uniform/ebp/per/sb3, first arm "
                           "rotating each cycle; warmup cycles untimed",

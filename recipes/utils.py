@@ -45,8 +45,16 @@ CONFIG_DIR = Path(__file__).parent / "config"
 CHECKPOINT = "checkpoint.pt"
 # Keys (and groups) a resumed run may change; everything else must match the checkpoint's config.
 # Where the workers run is among them: a run started locally may continue on a Ray cluster.
-RESUMABLE_KEYS = ("resume", "run_dir", "epochs", "device", "threads", "analysis")
-RESUMABLE_KEYS += ("collector.backend", "ray")
+RESUMABLE_KEYS = (
+    "resume",
+    "run_dir",
+    "epochs",
+    "device",
+    "threads",
+    "analysis",
+    "collector.backend",
+    "ray",
+)
 
 
 def presets(group: str) -> list[str]:
