@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
 from torchrl.modules import MLP, AdditiveGaussianModule, EGreedyModule, TanhModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate
@@ -40,6 +40,7 @@ from torchrl_ebp.energy import check_energy_params
 from torchrl_ebp.her import goal_steps, uniforms
 from torchrl_ebp.normalizers import RunningNormalizer
 from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
+from torchrl_ebp.storage import IndexSelectStorage
 
 CONFIG_DIR = Path(__file__).parent / "config"
 CHECKPOINT = "checkpoint.pt"
@@ -181,7 +182,8 @@ def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> 
 
 
 def make_replay_buffer(cfg: DictConfig, reward_fn: Callable) -> TensorDictReplayBuffer:
-    """A stock TorchRL buffer whose sampler draws (EBP, uniform or PER) and relabels (HER).
+    """A stock TorchRL buffer whose sampler draws (EBP, uniform or PER) and relabels (HER);
+    its storage is ``LazyTensorStorage`` reading batches with ``index_select``.
 
     ``rb.sample()`` ``[B]`` has ``desired_goal``, ``("next", "desired_goal")`` and
     ``("next", "reward")`` relabeled, plus ``her_relabeled``, ``index`` and, for PER,
@@ -206,7 +208,7 @@ def make_replay_buffer(cfg: DictConfig, reward_fn: Callable) -> TensorDictReplay
     else:
         raise ValueError(f"sampler.name={name!r}: expected one of {presets('sampler')}.")
     return TensorDictReplayBuffer(
-        storage=LazyTensorStorage(cfg.buffer_size), sampler=sampler, batch_size=cfg.batch_size
+        storage=IndexSelectStorage(cfg.buffer_size), sampler=sampler, batch_size=cfg.batch_size
     )
 
 

@@ -134,10 +134,11 @@ def test_energy_step_streams_the_same_numbers():
     ag = torch.rand(11, 7, dtype=torch.float64)
     kwargs = dict(quat=slice(3, 7), dt=DT, clip_max=2.5)
     params = check_energy_params(7, **kwargs)
-    motion, streamed = torch.zeros((), dtype=torch.float64), []
+    motion, streamed = torch.zeros(1, dtype=torch.float64), []
     for t in range(10):
         e, motion = energy_step(ag[t], ag[t + 1], motion, **params)
-        streamed.append(e)
+        assert e.shape == motion.shape == (1,)
+        streamed.append(e[0])
     torch.testing.assert_close(torch.stack(streamed), transition_energy(ag, **kwargs))
 
 
@@ -172,6 +173,10 @@ def test_energy_step_rejects_non_finite_goals():
     params = check_energy_params(3)
     ok, bad = torch.zeros(3), torch.tensor([0.0, float("nan"), 0.0])
     with pytest.raises(ValueError, match="non-finite"):
-        energy_step(ok, bad, torch.zeros(()), **params)
+        energy_step(ok, bad, torch.zeros(1), **params)
     with pytest.raises(ValueError, match="non-finite"):
-        energy_step(ok, torch.tensor([float("inf"), 0.0, 0.0]), torch.zeros(()), **params)
+        energy_step(ok, torch.tensor([float("inf"), 0.0, 0.0]), torch.zeros(1), **params)
+    batch_ok, batch_bad = torch.zeros(4, 3), torch.zeros(4, 3)
+    batch_bad[2, 2] = float("nan")  # only the height of one env
+    with pytest.raises(ValueError, match="non-finite"):
+        energy_step(batch_ok, batch_bad, torch.zeros(4, 1), **params)

@@ -18,7 +18,7 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 
-from torchrl_ebp import EnergyPrioritizedSampler, HERPrioritizedSampler
+from torchrl_ebp import EnergyPrioritizedSampler, HERPrioritizedSampler, IndexSelectStorage
 
 EPISODES = [[5, 3, 7, 4], [4, 6, 2], [2, 8, 1, 3]]  # 3 envs, unequal lengths, interleaved
 
@@ -360,11 +360,13 @@ def test_incomplete_trajectories(make_frames, reward_fn):
 
 
 @pytest.mark.parametrize("buffer", [TensorDictReplayBuffer, ReplayBuffer])
-@pytest.mark.parametrize("storage", [LazyTensorStorage, LazyMemmapStorage])
+@pytest.mark.parametrize("storage", [LazyTensorStorage, LazyMemmapStorage, IndexSelectStorage])
 @pytest.mark.parametrize("arm", ["ebp", "per"])
 def test_stock_buffers_and_storages(make_frames, reward_fn, buffer, storage, arm, tmp_path):
     make_storage = (
-        storage if storage is LazyTensorStorage else lambda n: storage(n, scratch_dir=tmp_path)
+        storage
+        if storage is not LazyMemmapStorage
+        else lambda n: storage(n, scratch_dir=tmp_path)
     )
     if arm == "ebp":
         sampler = EnergyPrioritizedSampler(reward_fn)
@@ -566,10 +568,11 @@ def test_storage_errors(make_frames, reward_fn):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
 @pytest.mark.parametrize("arm", ["ebp", "per"])
-def test_cuda_storage(make_frames, reward_fn, arm):
+@pytest.mark.parametrize("storage", [LazyTensorStorage, IndexSelectStorage])
+def test_cuda_storage(make_frames, reward_fn, arm, storage):
     capacity = 64
     sampler = _arms(reward_fn, capacity)[arm]()
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity, device="cuda"), sampler=sampler)
+    rb = TensorDictReplayBuffer(storage=storage(capacity, device="cuda"), sampler=sampler)
     rb.set_rng(torch.Generator().manual_seed(0))
     frames = make_frames(EPISODES)
     for start in range(0, frames.numel(), 9):

@@ -7,6 +7,7 @@ from torchrl_ebp.envs import make_goal_env
 from torchrl_ebp.energy import quaternion_to_euler, trajectory_energy, transition_energy
 from torchrl_ebp.presets import energy_preset
 from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
+from torchrl_ebp.storage import IndexSelectStorage
 from torchrl_ebp.transforms import TrajectoryEnergy
 
 __version__ = "0.1.0"
@@ -14,6 +15,7 @@ __version__ = "0.1.0"
 __all__ = [
     "EnergyPrioritizedSampler",
     "HERPrioritizedSampler",
+    "IndexSelectStorage",
     "TrajectoryEnergy",
     "energy_preset",
     "make_goal_env",

@@ -145,25 +145,28 @@ def _wrap(angle: Tensor) -> Tensor:
     return angle - (2 * math.pi) * torch.ceil((angle - math.pi) / (2 * math.pi))
 
 
-def _motion(prev_ag: Tensor, ag: Tensor, p: dict) -> tuple[Tensor, Tensor]:
-    """``(w_k E_k + w_r E_r of state ag reached from prev_ag, its height gain)``, both ``[...]``."""
+def _motion(prev_ag: Tensor, ag: Tensor, p: dict, keepdim: bool = False) -> tuple[Tensor, Tensor]:
+    """``(w_k E_k + w_r E_r of state ag reached from prev_ag, its height gain)``, both ``[...]``
+    (``[..., 1]`` with ``keepdim``)."""
     two_dt2 = 2 * p["dt"] ** 2
-    dpos = ag[..., p["pos"]] - prev_ag[..., p["pos"]]
-    energy = (dpos * dpos).sum(-1) * (p["weights"][1] * p["mass"] / two_dt2)
+    pos = p["pos"]
+    dpos = ag[..., pos] - prev_ag[..., pos]
+    energy = (dpos * dpos).sum(-1, keepdim=keepdim).mul_(p["weights"][1] * p["mass"] / two_dt2)
     if p["quat"] is not None:
         euler = quaternion_to_euler(torch.stack((prev_ag[..., p["quat"]], ag[..., p["quat"]])))
         dang = euler[1] - euler[0]
         if p["wrap_angles"]:
             dang = _wrap(dang)
         inertia = dang.new_tensor(p["inertia"])
-        energy = energy + (inertia * dang * dang).sum(-1) * (p["weights"][2] / two_dt2)
-    return energy, dpos[..., 2]
+        rotational = (inertia * dang * dang).sum(-1, keepdim=keepdim)
+        energy = energy.add_(rotational, alpha=p["weights"][2] / two_dt2)
+    return energy, dpos[..., 2:3] if keepdim else dpos[..., 2]
 
 
 def _increase(dz: Tensor, motion: Tensor, next_motion: Tensor, p: dict) -> Tensor:
     """Clipped energy increase ``clip(E(t+1) - E(t), 0, E_max)`` for a height gain ``dz``."""
-    potential = dz * (p["weights"][0] * p["mass"] * p["gravity"])
-    return (potential + (next_motion - motion)).clamp(min=0.0, max=p["clip_max"])
+    increase = torch.add(next_motion - motion, dz, alpha=p["weights"][0] * p["mass"] * p["gravity"])
+    return increase.clamp_(min=0.0, max=p["clip_max"])
 
 
 def energy_step(
@@ -178,16 +181,18 @@ def energy_step(
     Args:
         achieved_goal: ``[..., D]``, ``s_t``.
         next_achieved_goal: ``[..., D]``, ``s_{t+1}``.
-        motion_energy: ``[...]``, the motion energy of ``s_t`` (0 at the first state).
+        motion_energy: ``[..., 1]``, the motion energy of ``s_t`` (0 at the first state).
         **params: the validated keyword arguments of :func:`transition_energy`.
 
     Returns:
-        ``(e_t, motion energy of s_{t+1})``, both ``[...]``.
+        ``(e_t, motion energy of s_{t+1})``, both ``[..., 1]``.
     """
-    next_motion, dz = _motion(achieved_goal, next_achieved_goal, params)
+    next_motion, dz = _motion(achieved_goal, next_achieved_goal, params, keepdim=True)
     e = _increase(dz, motion_energy, next_motion, params)
-    # one reduction and one host sync: NaN or inf anywhere in pos/quat reaches this sum
-    if not math.isfinite(float((e + next_motion).sum())):
+    # NaN or inf anywhere in pos/quat reaches the motion energy (a sum of squared
+    # differences): one host sync, and no reduction for a single env
+    check = next_motion if next_motion.numel() == 1 else next_motion.sum()
+    if not math.isfinite(float(check)):
         raise ValueError(
             "the achieved goal contains non-finite values (NaN or inf) where energy is read."
         )

@@ -117,11 +117,10 @@ class TrajectoryEnergy(Transform):
                 f"TrajectoryEnergy: '{self.motion_key}' missing from the step input; reset the "
                 "env through the TransformedEnv that holds this transform before stepping it."
             )
-        e, next_motion = energy_step(ag, next_ag, motion.squeeze(-1), **self.energy_kwargs)
-        e = e.unsqueeze(-1)
+        e, next_motion = energy_step(ag, next_ag, motion, **self.energy_kwargs)
         next_tensordict.set(self.transition_key, e)
         next_tensordict.set(self.trajectory_key, tensordict.get(self.trajectory_key) + e)
-        next_tensordict.set(self.motion_key, next_motion.unsqueeze(-1))
+        next_tensordict.set(self.motion_key, next_motion)
         return next_tensordict
 
     def _energy_spec(self, ag_spec) -> Unbounded:
