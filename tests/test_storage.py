@@ -115,6 +115,7 @@ def test_cuda_reads_equal_the_stock_storage():
     assert (fast.get(index) == stock.get(index)).all()
     partial = IndexSelectStorage(40, device="cuda")
     TensorDictReplayBuffer(storage=partial).extend(_frames(12))
-    assert (partial.get(torch.tensor([1, 11], device="cuda"))["flag"].cpu() == torch.tensor(
-        [False, False]
-    )).all()
+    assert (
+        partial.get(torch.tensor([1, 11], device="cuda"))["flag"].cpu()
+        == torch.tensor([False, False])
+    ).all()

@@ -19,7 +19,7 @@ __all__ = ["IndexSelectStorage"]
 
 
 def gather_rows(table: TensorDictBase, index: torch.Tensor) -> TensorDict | None:
-    """``table`` ``[N]`` read at ``index`` ``[B]`` (long, in ``[0, N)``) as a new ``[B]`` TensorDict.
+    """``table`` ``[N]`` read at ``index`` ``[B]`` (long, in ``[0, N)``): a new ``[B]`` TensorDict.
 
     One ``index_select`` per leaf, nested tensordicts rebuilt as plain TensorDicts. Returns
     ``None`` when ``table`` holds anything else than plain tensors and TensorDicts (non-tensor
