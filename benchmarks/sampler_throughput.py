@@ -9,9 +9,13 @@ Usage::
 Systems, all measured in one process:
 
 - ``ebp_her``      this project: ``EnergyPrioritizedSampler`` (EBP + future HER, k = 4) in a stock
-                   ``TensorDictReplayBuffer``
+                   ``TensorDictReplayBuffer`` on the project's ``IndexSelectStorage`` (as the recipe)
 - ``uniform_her``  this project: the same sampler with ``prioritize=False`` (uniform HER)
-- ``tdrb_random``  ``TensorDictReplayBuffer`` + ``RandomSampler``: no HER, the reference
+- ``ebp_her_stock`` ``ebp_her`` on the stock ``LazyTensorStorage``: what the storage buys
+- ``tdrb_random``  ``TensorDictReplayBuffer`` + ``RandomSampler`` on ``LazyTensorStorage``: no HER,
+                   the reference
+- ``tdrb_index_select`` the reference on ``IndexSelectStorage``: the samplers' own cost on the
+                   same storage
 - ``slice``        ``SliceSampler(slice_len=1, cache_values=True)``: trajectory-aware, no HER
 - ``prioritized_slice`` ``PrioritizedSliceSampler(slice_len=1, cache_values=True)``, no HER
 - ``torchrl_her``  TorchRL ``HERReplayBuffer`` (future, 0.8)
@@ -75,7 +79,9 @@ EPISODE_POOL = 32  # distinct episodes reused (with fresh traj ids) for the time
 LABELS = {
     "ebp_her": "EBP+HER (torchrl_ebp)",
     "uniform_her": "uniform HER (torchrl_ebp)",
+    "ebp_her_stock": "EBP+HER, stock LazyTensorStorage",
     "tdrb_random": "TDRB+RandomSampler (no HER)",
+    "tdrb_index_select": "TDRB+RandomSampler, IndexSelectStorage",
     "slice": "SliceSampler (no HER)",
     "prioritized_slice": "PrioritizedSliceSampler (no HER)",
     "torchrl_her": "TorchRL HERReplayBuffer",
@@ -206,8 +212,8 @@ def _td_nbytes(td: TensorDict) -> int:
 
 
 def _tdrb(sampler, data: TensorDict, config: str, rb_cls=TensorDictReplayBuffer,
-          **kwargs) -> System:
-    rb = rb_cls(storage=LazyTensorStorage(len(data), device=data.device), sampler=sampler, **kwargs)
+          storage=LazyTensorStorage, **kwargs) -> System:
+    rb = rb_cls(storage=storage(len(data), device=data.device), sampler=sampler, **kwargs)
     rb.extend(data)
     return System(sample=lambda b: rb.sample(b), write=lambda ep: rb.extend(ep.td),
                   storage_bytes=_td_nbytes(rb.storage._storage), config=config)
@@ -222,20 +228,42 @@ def _project_sampler(**kwargs):
                                     **kwargs)
 
 
+def _index_select_storage():
+    try:
+        from torchrl_ebp.storage import IndexSelectStorage
+    except ImportError as err:
+        raise SystemUnavailable(f"torchrl_ebp.storage is not available ({err})") from err
+    return IndexSelectStorage
+
+
 def build_ebp_her(data: TensorDict) -> System:
-    config = "EnergyPrioritizedSampler(reward_fn=fetch_reward, strategy='future', her_ratio=0.8)"
-    return _tdrb(_project_sampler(), data, config)
+    config = ("EnergyPrioritizedSampler(reward_fn=fetch_reward, strategy='future', "
+              "her_ratio=0.8), IndexSelectStorage")
+    return _tdrb(_project_sampler(), data, config, storage=_index_select_storage())
 
 
 def build_uniform_her(data: TensorDict) -> System:
     config = ("EnergyPrioritizedSampler(prioritize=False, reward_fn=fetch_reward, "
-              "strategy='future', her_ratio=0.8)")
-    return _tdrb(_project_sampler(prioritize=False), data, config)
+              "strategy='future', her_ratio=0.8), IndexSelectStorage")
+    return _tdrb(_project_sampler(prioritize=False), data, config,
+                 storage=_index_select_storage())
+
+
+def build_ebp_her_stock(data: TensorDict) -> System:
+    config = ("EnergyPrioritizedSampler(reward_fn=fetch_reward, strategy='future', "
+              "her_ratio=0.8), LazyTensorStorage")
+    return _tdrb(_project_sampler(), data, config)
 
 
 def build_tdrb_random(data: TensorDict) -> System:
     return _tdrb(RandomSampler(), data,
                  "TensorDictReplayBuffer(LazyTensorStorage, RandomSampler())")
+
+
+def build_tdrb_index_select(data: TensorDict) -> System:
+    return _tdrb(RandomSampler(), data,
+                 "TensorDictReplayBuffer(IndexSelectStorage, RandomSampler())",
+                 storage=_index_select_storage())
 
 
 def build_slice(data: TensorDict) -> System:
@@ -359,7 +387,9 @@ def build_gather_floor(data: TensorDict) -> System:
 BUILDERS: dict[str, Callable[[TensorDict], System]] = {
     "ebp_her": build_ebp_her,
     "uniform_her": build_uniform_her,
+    "ebp_her_stock": build_ebp_her_stock,
     "tdrb_random": build_tdrb_random,
+    "tdrb_index_select": build_tdrb_index_select,
     "slice": build_slice,
     "prioritized_slice": build_prioritized_slice,
     "torchrl_her": build_torchrl_her,
@@ -545,6 +575,8 @@ def evaluate_targets(results: dict, n: int, small_b: int, large_b: int) -> list[
              ratio(tput(system, small_b), tput("sb3_her", small_b))),
             (f"{label} N={n} B={small_b}: throughput vs TDRB+RandomSampler", ">=", 0.8,
              ratio(tput(system, small_b), tput("tdrb_random", small_b))),
+            (f"{label} N={n} B={small_b}: throughput vs TDRB+RandomSampler on the same storage",
+             "info", None, ratio(tput(system, small_b), tput("tdrb_index_select", small_b))),
             (f"{label} N={n} B={large_b}: sample time vs gather floor", "<=", 3.0,
              _get(results, system, n, "batches", str(large_b), "time_ratio_to_floor")),
             (f"{label} N={n} B={small_b}: first sample after a write vs warm", "<=", 2.0,
@@ -553,7 +585,9 @@ def evaluate_targets(results: dict, n: int, small_b: int, large_b: int) -> list[
              _get(results, system, n, "insert", "ratio_to_plain_extend")),
         ]
         for target, op, threshold, value in rows:
-            if value is None:
+            if threshold is None:
+                status = "info"  # no target: shown beside the targets
+            elif value is None:
                 status = "N/A"
             else:
                 met = value >= threshold if op == ">=" else value <= threshold
@@ -593,7 +627,7 @@ def print_tables(results: dict, sizes: list[int], batch_sizes: list[int], target
           "\nins ep/s: one-episode writes per second on the full buffer; xplain: vs TDRB extend.")
     print(f"\n{'target':82s} {'value':>8s} {'need':>8s} status")
     for t in targets:
-        need = t["op"] + format(t["threshold"], "g")
+        need = "-" if t["threshold"] is None else t["op"] + format(t["threshold"], "g")
         print(f"{t['target']:82s} {fmt(t['value'], '8.2f')} {need:>8s} {t['status']}")
 
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "sampler_throughput.py"
-SYSTEMS = {"ebp_her", "uniform_her", "tdrb_random", "slice", "prioritized_slice", "torchrl_her",
-           "sb3_her", "gather_floor"}
+SYSTEMS = {"ebp_her", "uniform_her", "ebp_her_stock", "tdrb_random", "tdrb_index_select", "slice",
+           "prioritized_slice", "torchrl_her", "sb3_her", "gather_floor"}
 SAMPLING_KEYS = {"transitions_per_s", "sample_ms", "floor_transitions_per_s",
                  "time_ratio_to_floor", "calls_per_repeat"}
 
@@ -43,7 +43,8 @@ def test_every_system_is_measured_or_skipped_with_a_reason(report):
         assert set(by_size) == {str(n) for n in sizes}, name
         for record in by_size.values():
             if "skipped" in record:
-                assert name in {"ebp_her", "uniform_her", "sb3_her"} and record["skipped"]
+                assert name in {"ebp_her", "uniform_her", "ebp_her_stock", "tdrb_index_select",
+                                "sb3_her"} and record["skipped"]
                 continue
             assert record["fill_s"] >= 0 and record["memory"]["storage_bytes"] > 0
             assert set(record["batches"]) == {str(b) for b in batch_sizes}
@@ -63,8 +64,11 @@ def test_every_system_is_measured_or_skipped_with_a_reason(report):
 
 def test_targets_are_evaluated(report):
     targets = report["targets"]
-    assert len(targets) == 12
+    assert len(targets) == 14  # 6 targets and 1 same-storage ratio, for each project system
     for target in targets:
+        if target["threshold"] is None:
+            assert target["status"] == "info" and target["value"] > 0
+            continue
         assert target["status"] in {"PASS", "MISS", "N/A"}
         assert (target["value"] is None) == (target["status"] == "N/A")
 
