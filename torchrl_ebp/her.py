@@ -147,14 +147,14 @@ def relabel(
             f"HER relabel: goal shapes disagree: {next_ag_key!r} {tuple(achieved.shape)}, "
             f"{desired_goal_key!r} {tuple(desired.shape)}, candidate goals {tuple(goal.shape)}."
         )
-    mask = mask.to(desired.device)
+    if mask.device != desired.device:
+        mask = mask.to(desired.device)
     take = mask.view(B, *(1,) * (desired.ndim - 1))
-    goal = goal.to(desired.device, desired.dtype)
+    if goal.device != desired.device or goal.dtype != desired.dtype:
+        goal = goal.to(desired.device, desired.dtype)
     new_goal = torch.where(take, goal, desired)
     next_desired = batch.get(next_goal_key, None)
-    new_next_goal = (
-        new_goal if next_desired is None else torch.where(take, goal, next_desired)
-    )
+    new_next_goal = new_goal if next_desired is None else torch.where(take, goal, next_desired)
     reward = reward_fn(achieved, new_next_goal)
     if reward.numel() != B:
         raise ValueError(
@@ -170,8 +170,10 @@ def relabel(
         batch.unlock_()
     # A flat [B] TensorDict (what the buffers gather) and values of shape [B, ...] on the batch's
     # device (the goals were read from it): set()'s shape and device checks can be skipped.
-    fast = type(batch) is TensorDict and batch.batch_dims == 1 and (
-        batch.device is None or batch.device == desired.device == achieved.device
+    fast = (
+        type(batch) is TensorDict
+        and batch.batch_dims == 1
+        and (batch.device is None or batch.device == desired.device == achieved.device)
     )
     for key, value in (
         (desired_goal_key, new_goal),

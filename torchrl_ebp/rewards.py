@@ -17,6 +17,7 @@ implements that with ``euler_a[2] = euler_b[2]``, which is right for one goal (w
 uses) but, on a batch, overwrites row 2 instead of the z angle of every row. :class:`HandReward`
 applies the per-goal meaning to every row, i.e. it equals ``compute_reward`` called goal by goal.
 """
+
 from __future__ import annotations
 
 import functools
@@ -109,7 +110,9 @@ def _check_goals(
     dtype = torch.result_type(achieved_goal, desired_goal)
     if not dtype.is_floating_point:
         dtype = torch.get_default_dtype()
-    return achieved_goal.to(dtype), desired_goal.to(dtype)
+    if achieved_goal.dtype != dtype or desired_goal.dtype != dtype:
+        achieved_goal, desired_goal = achieved_goal.to(dtype), desired_goal.to(dtype)
+    return achieved_goal, desired_goal
 
 
 def fetch_reward(

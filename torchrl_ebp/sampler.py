@@ -428,7 +428,7 @@ class _Hindsight:
         flat = index.record_slots.view(-1)
         if with_slots:
             both = flat.index_select(0, torch.cat((position.add_(step), goal_position)))
-            slots, goal_slots = both.split(row.numel())
+            slots, goal_slots = both[: row.numel()], both[row.numel() :]  # views, no split()
         else:
             slots, goal_slots = None, flat.index_select(0, goal_position)
         achieved = _column(
@@ -436,7 +436,9 @@ class _Hindsight:
             self._next_achieved_goal_key,
             "the storage must hold the goal env's achieved goals",
         )
-        goal = achieved.index_select(0, goal_slots.to(achieved.device))
+        if goal_slots.device != achieved.device:
+            goal_slots = goal_slots.to(achieved.device)
+        goal = achieved.index_select(0, goal_slots)
         self._local.pending = (goal, u_coin < self.her_ratio)
         return slots
 
