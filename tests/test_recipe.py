@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 import os
 import signal
 import subprocess
@@ -267,6 +268,26 @@ def test_smoke_one_short_epoch(tmp_path, preset):
     horizon = OmegaConf.load(run_dir / "config.yaml").env.horizon
     assert scalar(run_dir, "progress/env_steps") == [(2 * horizon, 2.0 * horizon)]
     assert 0.0 <= scalar(run_dir, "test/success")[0][1] <= 1.0
+    if preset.startswith("hand"):  # the quaternion term, recomputed from the run's buffer
+        breakdown = subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "recipes" / "energy_breakdown.py"),
+                str(run_dir),
+                "--out",
+                str(tmp_path),
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert breakdown.returncode == 0, breakdown.stderr[-3000:]
+        result = json.loads((tmp_path / "energy_breakdown.json").read_text())
+        assert result["trajectories"] == 2 and result["transitions"] == 2 * horizon
+        assert result["max_abs_diff_vs_stored"] < 1e-3  # the run's own energies
+        assert 0 <= result["E_traj_position_only_over_full"] <= 1
+        assert result["E_traj_mean_unclipped"] >= result["E_traj_mean"] > 0
 
 
 # ---- the pieces ---------------------------------------------------------------------------
