@@ -1,6 +1,6 @@
 """Curves and tables of the HER / HER+EBP / HER+PER comparison, from the committed logs alone.
 
-    python recipes/report.py [results] [-o results] [--epochs 30]
+    python recipes/report.py [results] [-o results] [--epochs 30 | --epochs ENV=N ...]
 
 Reads ``results/<env>/<arm>/seed<k>/`` (written by ``recipes/experiments.py``) and writes,
 per env, ``<env>/curves.png`` (test success against env steps, mean ± std over seeds) and
@@ -17,7 +17,8 @@ per env, ``<env>/curves.png`` (test success against env steps, mean ± std over 
 
 Every seed that ran is in the means; runs that are partial or crashed are marked. With
 ``--epochs N`` every run is compared over its first N epochs (a run that went on longer is cut
-there, and marked).
+there, and marked); ``--epochs fetch_push=30 hand_egg=10 ...`` gives N per env (every env of
+``results``), as ``recipes/experiments.py --epochs`` does.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from experiments import epochs_per_env  # noqa: E402
 from plot import read_scalar  # noqa: E402
 
 ARMS = ("uniform", "ebp", "per")
@@ -153,12 +155,17 @@ def main() -> None:
     parser.add_argument("results", nargs="?", type=Path, default=Path("results"))
     parser.add_argument("-o", "--out", type=Path, default=None, help="defaults to the results dir")
     parser.add_argument(
-        "--epochs", type=int, default=None, help="compare the first N epochs of every run"
+        "--epochs",
+        nargs="+",
+        default=None,
+        help="compare the first N epochs of every run: N, or ENV=N for each env",
     )
     args = parser.parse_args()
     out = args.out or args.results
-    for env_dir in sorted(p for p in args.results.iterdir() if p.is_dir()):
-        print(report_env(env_dir, out, args.epochs))
+    env_dirs = sorted(p for p in args.results.iterdir() if p.is_dir())
+    epochs = {} if args.epochs is None else epochs_per_env([d.name for d in env_dirs], args.epochs)
+    for env_dir in env_dirs:
+        print(report_env(env_dir, out, epochs.get(env_dir.name)))
 
 
 if __name__ == "__main__":

@@ -92,6 +92,8 @@ def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tm
 
     rows = report("--epochs", "3")
     assert rows["| HER+EBP"][1] == "1 (seed1 finished (4 epochs, cut to 3))"
+    env = next(p.name for p in results.iterdir() if p.is_dir())
+    assert report("--epochs", f"{env}=3") == rows  # the same, per env
     assert rows["| HER+EBP"][2] == "0.500 ± 0.000 @ 3000" and rows["| HER+EBP"][3] == "0.500"
     assert rows["| HER+PER"][1] == "1 (seed1 partial)"
     assert rows["| HER"][5] == "–"  # HER's final success is 0: no sample-efficiency ratio
