@@ -1,0 +1,83 @@
+env:
+  name: hand_egg
+  id: HandManipulateEggFull-v1
+  horizon: 100
+  gamma: 0.99
+  goal_dim: 7
+  reward:
+    _target_: torchrl_ebp.rewards.hand_reward
+    target_position: random
+    target_rotation: xyz
+    distance_threshold: 0.01
+    rotation_threshold: 0.1
+    ignore_z_target_rotation: false
+  energy:
+    pos:
+    - 0
+    - 3
+    quat:
+    - 3
+    - 7
+    clip_max: 2.5
+    dt: 0.04
+    gravity: 9.81
+    mass: 1.0
+    inertia:
+    - 1.0
+    - 1.0
+    - 1.0
+    weights:
+    - 1.0
+    - 1.0
+    - 1.0
+    wrap_angles: true
+sampler:
+  name: ebp
+  alpha: 1.0
+  rank_based: false
+  eps: 0.0
+logger:
+  backend: csv
+seed: 2
+device: auto
+threads: 1
+run_dir: runs/hand_egg/ebp/seed2
+resume: runs/hand_egg/ebp/seed2
+epochs: 10
+cycles: 50
+episodes_per_cycle: 2
+batches: 40
+eval_episodes: 10
+batch_size: 256
+buffer_size: 1000000
+collector:
+  num_workers: 1
+  backend: local
+  utd_ratio: null
+ray:
+  address: null
+  connect_timeout_s: 30
+  cpus_per_worker: 1
+her:
+  strategy: future
+  ratio: 0.8
+network:
+  hidden:
+  - 256
+  - 256
+  - 256
+optim:
+  actor_lr: 0.001
+  critic_lr: 0.001
+  polyak: 0.95
+  action_l2: 1.0
+exploration:
+  noise_eps: 0.2
+  random_eps: 0.3
+analysis:
+  energy_td_every: 5
+  trajectories: 1000
+normalizer:
+  clip_obs: 200.0
+  clip_range: 5.0
+  eps: 0.01
