@@ -61,9 +61,10 @@ class IndexSelectStorage(LazyTensorStorage):
             or self.ndim != 1
             or not self.initialized
             or not isinstance(table, TensorDictBase)
+            or table.device is None  # leaves on several devices
         ):
             return super().get(index)
-        if index.device != table.device and table.device is not None:
+        if index.device != table.device:
             index = index.to(table.device)
         if index.device.type == "cpu":
             if index.numel():
