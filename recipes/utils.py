@@ -41,6 +41,7 @@ from torchrl_ebp.her import goal_steps, uniforms
 from torchrl_ebp.normalizers import RunningNormalizer
 from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
 from torchrl_ebp.storage import IndexSelectStorage
+from torchrl_ebp.trajectories import episode_starts
 
 CONFIG_DIR = Path(__file__).parent / "config"
 CHECKPOINT = "checkpoint.pt"
@@ -353,8 +354,7 @@ def update_normalizers(normalizers, episodes: TensorDictBase, cfg: DictConfig) -
     obs_normalizer, goal_normalizer = normalizers
     done = episodes["next", "done"].reshape(-1)
     n = done.numel()
-    first = torch.ones_like(done)
-    first[1:] = done[:-1]
+    first = episode_starts(done)
     rows = torch.arange(n)
     start = torch.cummax(
         torch.where(first, rows, 0), 0

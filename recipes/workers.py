@@ -28,6 +28,8 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from utils import env_maker
 
+from torchrl_ebp.trajectories import episode_starts
+
 RAY_HINT = "collector.backend=ray needs Ray: pip install -e '.[ray]' (ray==2.61.0)"
 BACKENDS = ("local", "ray")
 AnyCollector = Collector | MultiSyncCollector | RayCollector
@@ -388,8 +390,6 @@ def number_episodes(batch: TensorDictBase, first_id: int) -> TensorDictBase:
     to finish; ids from the run's episode counter keep the workers' episodes apart and runs
     (and resumed runs) reproducible.
     """
-    done = batch["next", "done"].reshape(-1)
-    first = torch.ones_like(done)
-    first[1:] = done[:-1]
+    first = episode_starts(batch["next", "done"].reshape(-1))
     batch["collector", "traj_ids"] = first_id + first.long().cumsum(0) - 1
     return batch

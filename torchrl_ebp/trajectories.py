@@ -12,7 +12,15 @@ from typing import Any, NamedTuple
 
 import torch
 
-__all__ = ["TrajectoryIndex", "WriteResult"]
+__all__ = ["TrajectoryIndex", "WriteResult", "episode_starts"]
+
+
+def episode_starts(done: torch.Tensor) -> torch.Tensor:
+    """``[..., n]`` bool: which steps of time-ordered ``done`` flags ``[..., n]`` start an episode
+    (the first step, and every step after a done)."""
+    first = torch.ones_like(done, dtype=torch.bool)
+    first[..., 1:] = done[..., :-1]
+    return first
 
 
 class WriteResult(NamedTuple):

@@ -10,6 +10,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_ebp.energy import SliceLike, check_energy_params, energy_step, transition_energy
+from torchrl_ebp.trajectories import episode_starts
 
 __all__ = ["TrajectoryEnergy"]
 
@@ -166,10 +167,8 @@ class TrajectoryEnergy(Transform):
                 "trajectories apart in collected data; collect with a TorchRL collector."
             )
         done = done.reshape(*tensordict.shape, -1).any(-1)
-        starts = torch.zeros_like(done)
-        starts[..., 0] = True  # the first frame of every row ([B, T]) or of the batch
-        starts[..., 1:] = done[..., :-1]
-        return starts.reshape(-1).cumsum(0)
+        # the first frame of every row ([B, T]) or of the batch starts one
+        return episode_starts(done).reshape(-1).cumsum(0)
 
     def _energy_of_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
         flat = tensordict.reshape(-1)
