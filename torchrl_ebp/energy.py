@@ -149,11 +149,7 @@ def _motion(prev_ag: Tensor, ag: Tensor, p: dict, keepdim: bool = False) -> tupl
     """``(w_k E_k + w_r E_r of state ag reached from prev_ag, its height gain)``, both ``[...]``
     (``[..., 1]`` with ``keepdim``)."""
     two_dt2 = 2 * p["dt"] ** 2
-    pos = p["pos"]
-    if pos.start == 0 and pos.stop == ag.shape[-1]:  # the goal is the position (Fetch)
-        dpos = ag - prev_ag  # no slicing: fewer ops per env step
-    else:
-        dpos = ag[..., pos] - prev_ag[..., pos]
+    dpos = ag[..., p["pos"]] - prev_ag[..., p["pos"]]
     energy = (dpos * dpos).sum(-1, keepdim=keepdim).mul_(p["weights"][1] * p["mass"] / two_dt2)
     if p["quat"] is not None:
         euler = quaternion_to_euler(torch.stack((prev_ag[..., p["quat"]], ag[..., p["quat"]])))
