@@ -168,6 +168,7 @@ class SB3Arm:
         action_dim = env.action_space.shape[0]
         max_u = float(env.action_space.high.max())
         self.steps_per_cycle = cfg.episodes_per_cycle * cfg.env.horizon
+        self.batches = recipe.updates_per_cycle(cfg)
         self.model = DDPG(
             "MultiInputPolicy", env,
             learning_rate=cfg.optim.actor_lr,
@@ -177,7 +178,7 @@ class SB3Arm:
             tau=1.0 - cfg.optim.polyak,  # SB3 soft-updates after every gradient step
             gamma=cfg.env.gamma,
             train_freq=(cfg.episodes_per_cycle, "episode"),
-            gradient_steps=recipe.updates_per_cycle(cfg),
+            gradient_steps=self.batches,
             action_noise=NormalActionNoise(np.zeros(action_dim),
                                            cfg.exploration.noise_eps * max_u * np.ones(action_dim)),
             replay_buffer_class=HerReplayBuffer,
@@ -187,7 +188,6 @@ class SB3Arm:
             device="cpu",
             verbose=0,
         )
-        self.batches = recipe.updates_per_cycle(cfg)
         self.times: dict[str, list[float]] = defaultdict(list)
         self._current: dict[str, float] = {}
         for method in ("collect_rollouts", "train"):

@@ -58,7 +58,7 @@ def main() -> None:
     frames = complete_trajectories(args.run_dir)
     e, E = energies(frames, **preset)
     _, E_pos = energies(frames, **{**preset, "quat": None})
-    e_free, E_free = energies(frames, **{**preset, "clip_max": None})
+    _, E_free = energies(frames, **{**preset, "clip_max": None})
     stored = frames["next", "trajectory_energy"].reshape(-1)[frames["next", "done"].reshape(-1)]
     clip = preset.get("clip_max")
     result = {

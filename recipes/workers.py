@@ -149,11 +149,16 @@ def _wait_for_ray_workers(collector: RayCollector, timeout: float, env_id: str) 
             "s; raise it for a slow or busy cluster."
         )
     except ray.exceptions.RayActorError as died:
-        ids = [actor._actor_id.hex() for actor in collector.remote_collectors]
+        ids = _actor_ids(collector)
         index = ids.index(died.actor_id) if died.actor_id in ids else "?"
         message = f"Ray worker {index} (actor {died.actor_id}) died while starting {env_id}: {died}"
     collector.shutdown()
     raise RuntimeError(message)
+
+
+def _actor_ids(collector: AnyCollector) -> list[str]:
+    """The Ray actor ids of ``collector``'s workers, by worker index (none when local)."""
+    return [actor._actor_id.hex() for actor in getattr(collector, "remote_collectors", None) or []]
 
 
 def _check_ray_room(cfg: DictConfig, cpus: float) -> None:
@@ -270,9 +275,7 @@ def collect(
     A dead worker raises :class:`WorkerFailure` naming ``role`` (``"training"``/``"test"``),
     the worker and ``env_id``.
     """
-    ray_actors = [  # before the call: a failing RayCollector forgets its actors
-        actor._actor_id.hex() for actor in getattr(collector, "remote_collectors", None) or []
-    ]
+    ray_actors = _actor_ids(collector)  # before the call: a failing RayCollector forgets them
     try:
         _raise_if_dead(collector, role, env_id)
         collector.update_policy_weights_()
