@@ -14,8 +14,9 @@ SIGTERM) forwards Ctrl-C to the jobs, which checkpoint and stop.
 
 After every job, and with ``--export``, the committed part of each run goes to
 ``results/<env>/<arm>/seed<k>/``: the CSV logs (``scalars/``), ``config.yaml`` and
-``summary.json`` (status ``finished`` / ``partial`` / ``crashed``, epochs done, last and best
-test success, env steps, wall time, the commands that ran). ``recipes/report.py`` reads only
+``summary.json`` (status ``finished`` / ``partial`` / ``crashed``, or ``running`` while a job
+runs or after its runner was killed; epochs done, last and best test success, env steps, wall
+time, and every command that ran, recorded as it starts). ``recipes/report.py`` reads only
 those.
 """
 
@@ -102,7 +103,25 @@ def command_for(job: Job) -> list[str]:
     return base
 
 
-def export(job: Job, status: str, command: list[str] | None = None) -> None:
+def _read_summary(job: Job) -> dict:
+    path = job.result_dir / "summary.json"
+    return json.loads(path.read_text()) if path.is_file() else {"commands": []}
+
+
+def record_start(job: Job, command: list[str]) -> None:
+    """Adds ``command`` to the run's summary, status ``running``, before the job starts.
+
+    A runner killed outright (the session ends) never exports; the summary then still names
+    every command that ran, and says the run did not stop cleanly.
+    """
+    summary = _read_summary(job)
+    summary["commands"].append(" ".join(["python", _short(RECIPE), *command[2:]]))
+    summary["status"] = "running"
+    job.result_dir.mkdir(parents=True, exist_ok=True)
+    (job.result_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def export(job: Job, status: str) -> None:
     """Copies the committed part of ``job``'s run to ``results/`` and writes its summary."""
     if not (job.run_dir / "config.yaml").is_file():
         return
@@ -111,10 +130,7 @@ def export(job: Job, status: str, command: list[str] | None = None) -> None:
         shutil.copytree(job.run_dir / "scalars", out / "scalars", dirs_exist_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     shutil.copy2(job.run_dir / "config.yaml", out / "config.yaml")
-    summary_path = out / "summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"commands": []}
-    if command is not None:
-        summary["commands"].append(" ".join(["python", _short(RECIPE), *command[2:]]))
+    summary = _read_summary(job)
     success = []
     if (out / "scalars" / "test" / "success.csv").is_file():
         success = [
@@ -134,7 +150,7 @@ def export(job: Job, status: str, command: list[str] | None = None) -> None:
         wall_s=last_value(out, "time/wall"),
         exported=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )
-    summary_path.write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
 def run(jobs: list[Job], parallel: int) -> int:
@@ -143,13 +159,13 @@ def run(jobs: list[Job], parallel: int) -> int:
         if job not in todo:
             print(f"finished: {job.name}")
             export(job, "finished")
-    running: dict[str, tuple[Job, subprocess.Popen, list[str]]] = {}
+    running: dict[str, tuple[Job, subprocess.Popen]] = {}
     stopping = False
 
     def stop(signum, frame):
         nonlocal stopping
         stopping = True
-        for _, process, _ in running.values():
+        for _, process in running.values():
             process.send_signal(signal.SIGINT)  # the recipe checkpoints on Ctrl-C
 
     signal.signal(signal.SIGINT, stop)
@@ -162,17 +178,18 @@ def run(jobs: list[Job], parallel: int) -> int:
             job.run_dir.parent.mkdir(parents=True, exist_ok=True)
             log = (job.run_dir.parent / f"{job.run_dir.name}.log").open("a")
             print(f"start:    {job.name} ({'resume' if 'resume=' in command[-1] else 'fresh'})")
+            record_start(job, command)
             process = subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-            running[job.name] = (job, process, command)
+            running[job.name] = (job, process)
         time.sleep(5)
-        for name, (job, process, command) in list(running.items()):
+        for name, (job, process) in list(running.items()):
             rc = process.poll()
             if rc is None:
                 continue
             del running[name]
             status = "crashed" if rc not in (0, 130) else "ok"
             failures += status == "crashed"
-            export(job, status, command)
+            export(job, status)
             print(
                 f"{'crashed' if status == 'crashed' else 'stopped'}:  {name} (exit {rc}, "
                 f"{epochs_done(job.run_dir)}/{job.epochs} epochs; log {job.run_dir}.log)"

@@ -116,3 +116,20 @@ def test_epochs_may_be_given_per_env():
     }
     with pytest.raises(SystemExit, match="ENV=N for each of --env fetch_push hand_egg"):
         epochs_per_env(["fetch_push", "hand_egg"], ["fetch_push=30"])
+
+
+def test_a_command_is_recorded_when_its_job_starts(tmp_path):
+    """A runner killed outright (no export) still leaves every command in summary.json."""
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from experiments import Job, command_for, record_start
+
+    job = Job("fetch_push", "ebp", 1, 30, runs=tmp_path / "runs", results=tmp_path / "results")
+    record_start(job, command_for(job))
+    job.epochs = 50
+    record_start(job, command_for(job))
+    summary = json.loads((job.result_dir / "summary.json").read_text())
+    assert summary["status"] == "running"
+    assert [command.split()[:2] for command in summary["commands"]] == [
+        ["python", "recipes/ddpg_her_ebp.py"]
+    ] * 2
+    assert "epochs=30" in summary["commands"][0] and "epochs=50" in summary["commands"][1]
