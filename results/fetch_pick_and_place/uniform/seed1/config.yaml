@@ -34,8 +34,8 @@ seed: 1
 device: auto
 threads: 1
 run_dir: runs/fetch_pick_and_place/uniform/seed1
-resume: null
-epochs: 20
+resume: runs/fetch_pick_and_place/uniform/seed1
+epochs: 30
 cycles: 50
 episodes_per_cycle: 2
 batches: 40
