@@ -38,8 +38,8 @@ seed: 3
 device: auto
 threads: 1
 run_dir: runs/fetch_pick_and_place/per/seed3
-resume: null
-epochs: 10
+resume: runs/fetch_pick_and_place/per/seed3
+epochs: 30
 cycles: 50
 episodes_per_cycle: 2
 batches: 40
