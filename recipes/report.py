@@ -7,7 +7,9 @@ per env, ``<env>/curves.png`` (test success against env steps, mean ± std over 
 ``<env>/report.md``, and prints the tables:
 
 - final success (the mean curve at the last env-step count every seed of the arm reached,
-  which is given beside it) and best success (mean over seeds of each seed's best);
+  which is given beside it), success over the last 5 epochs (each seed's mean over its last 5
+  test evaluations, then mean ± std over seeds: steadier than one epoch's few test episodes)
+  and best success (mean over seeds of each seed's best);
 - success at equal env steps (the last env-step count every run of the env reached);
 - sample efficiency (the paper's measure): env steps uniform HER needs to reach its final
   success, divided by the env steps the arm needs to reach it (on the mean curves); undefined
@@ -37,6 +39,7 @@ from plot import read_scalar  # noqa: E402
 
 ARMS = ("uniform", "ebp", "per")
 LABELS = {"uniform": "HER", "ebp": "HER+EBP", "per": "HER+PER"}
+LAST = 5  # epochs averaged in "success, last 5 epochs"
 
 
 def load_runs(env_dir: Path, epochs: int | None = None) -> dict[str, list[dict]]:
@@ -112,13 +115,15 @@ def report_env(env_dir: Path, out_dir: Path, epochs: int | None = None) -> str:
         f"final success ({base_final:.3f}) / env steps for the arm to reach it"
         + (" (undefined while that is 0)." if not base_final > 0 else "."),
         "",
-        "| arm | seeds (status) | final success | best success | success @ equal steps | "
+        f"| arm | seeds (status) | final success | success, last {LAST} epochs | best success | "
+        "success @ equal steps | "
         "sample efficiency vs HER | s / epoch | epoch time vs HER | energy-TD r |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for arm in arms:
         grid, mean, std = curves[arm]
         best = np.mean([run["success"].max() for run in runs[arm]])
+        last = [run["success"][-LAST:].mean() for run in runs[arm]]
         at_common = [np.interp(common, run["steps"], run["success"]) for run in runs[arm]]
         reach = steps_to_reach(grid, mean, base_final)
         if not base_final > 0:
@@ -135,6 +140,7 @@ def report_env(env_dir: Path, out_dir: Path, epochs: int | None = None) -> str:
             LABELS.get(arm, arm),
             f"{len(runs[arm])} ({statuses})",
             f"{mean[-1]:.3f} ± {std[-1]:.3f} @ {grid[-1]:.0f}",
+            f"{np.mean(last):.3f} ± {np.std(last):.3f}",
             f"{best:.3f}",
             f"{np.mean(at_common):.3f} ± {np.std(at_common):.3f}",
             efficiency,

@@ -94,15 +94,16 @@ def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tm
     assert rows["| HER+EBP"][1] == "1 (seed1 finished (4 epochs, cut to 3))"
     env = next(p.name for p in results.iterdir() if p.is_dir())
     assert report("--epochs", f"{env}=3") == rows  # the same, per env
-    assert rows["| HER+EBP"][2] == "0.500 ± 0.000 @ 3000" and rows["| HER+EBP"][3] == "0.500"
+    assert rows["| HER+EBP"][2] == "0.500 ± 0.000 @ 3000" and rows["| HER+EBP"][4] == "0.500"
+    assert rows["| HER+EBP"][3] == "0.333 ± 0.000"  # the mean of its 3 (< 5) epochs
     assert rows["| HER+PER"][1] == "1 (seed1 partial)"
-    assert rows["| HER"][5] == "–"  # HER's final success is 0: no sample-efficiency ratio
+    assert rows["| HER"][6] == "–"  # HER's final success is 0: no sample-efficiency ratio
     assert report()["| HER+EBP"][2] == "1.000 ± 0.000 @ 4000"
 
     fake_run(results, "uniform", 1, [0.0, 0.0, 0.5])  # HER reaches its final 0.5 at 3000 steps
     rows = report("--epochs", "3")
-    assert rows["| HER"][5] == "1.00×" and rows["| HER+EBP"][5] == "1.50×"  # at 2000 steps
-    assert rows["| HER+PER"][5] == "1.50×"
+    assert rows["| HER"][6] == "1.00×" and rows["| HER+EBP"][6] == "1.50×"  # at 2000 steps
+    assert rows["| HER+PER"][6] == "1.50×"
 
 
 def test_epochs_may_be_given_per_env():
