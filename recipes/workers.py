@@ -107,7 +107,6 @@ def make_collector(
             remote_configs=dict(num_cpus=cpus, num_gpus=0, memory=None),
             **kwargs,
         )
-        _wait_for_ray_workers(collector, float(cfg.ray.start_timeout_s), cfg.env.id)
         return collector
     local = dict(
         total_frames=-1,
@@ -125,35 +124,6 @@ def make_collector(
         weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
         **local,
     )
-
-
-def _wait_for_ray_workers(collector: RayCollector, timeout: float, env_id: str) -> None:
-    """Returns once every Ray worker has built its env and policy (``ray.start_timeout_s``).
-
-    Why: TorchRL connects the weight sync on the first weight update, with a fixed 60 s
-    rendezvous, and an actor still starting then (its imports and MuJoCo on a busy node) misses
-    it and fails the run. Waiting here first gives the actors ``timeout`` to start, and a worker
-    that dies or does not start is named. The actors are stopped before raising.
-    """
-    import ray
-
-    ready = [actor.__ray_ready__.remote() for actor in collector.remote_collectors]
-    try:
-        ray.get(ready, timeout=timeout)
-        return
-    except ray.exceptions.GetTimeoutError:
-        done, _ = ray.wait(ready, num_returns=len(ready), timeout=0)
-        late = [index for index, ref in enumerate(ready) if ref not in done]
-        message = (
-            f"Ray worker(s) {late} did not start {env_id} within ray.start_timeout_s={timeout:g} "
-            "s; raise it for a slow or busy cluster."
-        )
-    except ray.exceptions.RayActorError as died:
-        ids = _actor_ids(collector)
-        index = ids.index(died.actor_id) if died.actor_id in ids else "?"
-        message = f"Ray worker {index} (actor {died.actor_id}) died while starting {env_id}: {died}"
-    collector.shutdown()
-    raise RuntimeError(message)
 
 
 def _actor_ids(collector: AnyCollector) -> list[str]:

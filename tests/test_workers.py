@@ -187,16 +187,6 @@ def test_ray_workers_that_do_not_fit_the_cluster_fail_instead_of_waiting(ray_clu
         collector_for(cfg, deterministic=False)
 
 
-def test_ray_workers_that_do_not_start_in_time_fail_and_free_the_cluster(ray_cluster):
-    cfg = config("collector.backend=ray", "ray.start_timeout_s=0.001")
-    with pytest.raises(RuntimeError, match=r"Ray worker\(s\) \[0, 1\] did not start FetchReach-v4"):
-        collector_for(cfg, deterministic=False)
-    deadline = time.monotonic() + 30
-    while ray.available_resources().get("CPU", 0) < 2 and time.monotonic() < deadline:
-        time.sleep(0.5)
-    assert ray.available_resources().get("CPU", 0) == 2
-
-
 def test_ray_backend_refuses_a_learner_off_the_cpu():
     cfg = config("collector.backend=ray")
     env = utils.make_env(cfg.env)

@@ -34,7 +34,6 @@ ray:                      # collector.backend=ray only; the learner and buffer s
   address: null           # null: start a local Ray instance; auto: join `ray start --head` of this
                           # machine (or RAY_ADDRESS); host:port: join that head node
   connect_timeout_s: 30   # fail, naming the address, if it does not answer within this time
-  start_timeout_s: 300    # fail, naming the worker, if an actor has not built its env by then
   cpus_per_worker: 1      # Ray CPUs each training worker reserves (test workers reserve none)
 
 her:
