@@ -39,7 +39,7 @@ device: auto
 threads: 1
 run_dir: runs/fetch_pick_and_place/per/seed3
 resume: runs/fetch_pick_and_place/per/seed3
-epochs: 30
+epochs: 40
 cycles: 50
 episodes_per_cycle: 2
 batches: 40
@@ -53,7 +53,6 @@ collector:
 ray:
   address: null
   connect_timeout_s: 30
-  start_timeout_s: 300
   cpus_per_worker: 1
 her:
   strategy: future

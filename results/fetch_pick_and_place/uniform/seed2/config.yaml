@@ -35,7 +35,7 @@ device: auto
 threads: 1
 run_dir: runs/fetch_pick_and_place/uniform/seed2
 resume: runs/fetch_pick_and_place/uniform/seed2
-epochs: 30
+epochs: 40
 cycles: 50
 episodes_per_cycle: 2
 batches: 40
