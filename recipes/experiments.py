@@ -108,6 +108,11 @@ def _read_summary(job: Job) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {"commands": []}
 
 
+def _write_summary(job: Job, summary: dict) -> None:
+    job.result_dir.mkdir(parents=True, exist_ok=True)
+    (job.result_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
 def record_start(job: Job, command: list[str]) -> None:
     """Adds ``command`` to the run's summary, status ``running``, before the job starts.
 
@@ -117,8 +122,7 @@ def record_start(job: Job, command: list[str]) -> None:
     summary = _read_summary(job)
     summary["commands"].append(" ".join(["python", _short(RECIPE), *command[2:]]))
     summary["status"] = "running"
-    job.result_dir.mkdir(parents=True, exist_ok=True)
-    (job.result_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _write_summary(job, summary)
 
 
 def export(job: Job, status: str) -> None:
@@ -150,7 +154,7 @@ def export(job: Job, status: str) -> None:
         wall_s=last_value(out, "time/wall"),
         exported=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _write_summary(job, summary)
 
 
 def run(jobs: list[Job], parallel: int) -> int:

@@ -97,7 +97,7 @@ def make_collector(
             )
         cpus = 0 if deterministic else cfg.ray.cpus_per_worker
         _check_ray_room(cfg, workers * cpus)
-        collector = RayCollector(
+        return RayCollector(
             [make] * workers,
             policy,
             total_frames=2**62,  # RayCollector has no "endless" (-1)
@@ -107,7 +107,6 @@ def make_collector(
             remote_configs=dict(num_cpus=cpus, num_gpus=0, memory=None),
             **kwargs,
         )
-        return collector
     local = dict(
         total_frames=-1,
         policy_device=device,
