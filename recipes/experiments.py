@@ -126,14 +126,19 @@ def record_start(job: Job, command: list[str]) -> None:
 
 
 def export(job: Job, status: str) -> None:
-    """Copies the committed part of ``job``'s run to ``results/`` and writes its summary."""
-    if not (job.run_dir / "config.yaml").is_file():
-        return
+    """Copies the committed part of ``job``'s run to ``results/`` and writes its summary.
+
+    A job that died before writing its config has nothing to copy, but its summary (from
+    :func:`record_start`) still gets the final status, so it does not stay ``running``.
+    """
     out = job.result_dir
-    if (job.run_dir / "scalars").is_dir():
-        shutil.copytree(job.run_dir / "scalars", out / "scalars", dirs_exist_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(job.run_dir / "config.yaml", out / "config.yaml")
+    if (job.run_dir / "config.yaml").is_file():
+        if (job.run_dir / "scalars").is_dir():
+            shutil.copytree(job.run_dir / "scalars", out / "scalars", dirs_exist_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(job.run_dir / "config.yaml", out / "config.yaml")
+    elif not (out / "summary.json").is_file():
+        return  # never started: nothing to export
     summary = _read_summary(job)
     success = []
     if (out / "scalars" / "test" / "success.csv").is_file():

@@ -134,3 +134,18 @@ def test_a_command_is_recorded_when_its_job_starts(tmp_path):
         ["python", "recipes/ddpg_her_ebp.py"]
     ] * 2
     assert "epochs=30" in summary["commands"][0] and "epochs=50" in summary["commands"][1]
+
+
+def test_a_job_that_dies_before_its_config_is_marked_crashed(tmp_path):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from experiments import Job, command_for, export, record_start
+
+    job = Job("fetch_push", "ebp", 1, 30, runs=tmp_path / "runs", results=tmp_path / "results")
+    record_start(job, command_for(job))
+    export(job, "crashed")  # the recipe failed before writing run_dir/config.yaml
+    summary = json.loads((job.result_dir / "summary.json").read_text())
+    assert summary["status"] == "crashed" and summary["epochs_done"] == 0
+    assert len(summary["commands"]) == 1
+    other = Job("fetch_push", "per", 1, 30, runs=tmp_path / "runs", results=tmp_path / "results")
+    export(other, "ok")  # never started: nothing is written
+    assert not other.result_dir.exists()
