@@ -1,8 +1,16 @@
-"""Shared fixtures: synthetic goal-env frames whose goals encode where they come from."""
+"""Shared fixtures: synthetic goal-env frames whose goals encode where they come from, and a
+guard that fails any test whose process connects a socket beyond loopback."""
 
 from __future__ import annotations
 
-import pytest
+import ipaddress
+import os
+import socket
+
+# Before any test imports Ray: a head it starts must not post usage stats (subprocesses inherit it).
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+
+import pytest  # noqa: E402
 import torch
 from tensordict import TensorDict
 
@@ -68,3 +76,62 @@ def make_frames():
 @pytest.fixture(scope="session")
 def reward_fn():
     return goal_reward
+
+
+# ====================================================================
+# Loopback only: tests talk to 127.0.0.0/8 and ::1, never to another address
+# ------------------------------------------------------------------
+
+
+class ForeignAddressError(ConnectionRefusedError):
+    """A test's socket tried to connect beyond loopback; nothing was sent."""
+
+
+FOREIGN_CONNECTIONS: list[str] = []  # every refused destination, checked after each test
+
+
+def is_loopback_destination(family: int, address) -> bool:
+    """``True`` for a Unix socket path or a literal loopback IP (or ``localhost``); a host name
+    is refused unresolved (resolving it could itself leave the machine)."""
+    if family not in (socket.AF_INET, socket.AF_INET6):
+        return True
+    host = address[0]
+    if host == "localhost":
+        return True
+    try:
+        ip = ipaddress.ip_address(host.split("%")[0])
+    except ValueError:
+        return False
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped
+    return ip.is_loopback
+
+
+def _guarded(real):
+    def connect(self, address):
+        if not is_loopback_destination(self.family, address):
+            FOREIGN_CONNECTIONS.append(repr(address))
+            raise ForeignAddressError(f"tests may connect to loopback only; refused {address!r}")
+        return real(self, address)
+
+    connect.real = real
+    return connect
+
+
+# Installed at import, before any test module imports a library that may connect;
+# socket.create_connection and asyncio go through socket.socket.connect too.
+if not hasattr(socket.socket.connect, "real"):
+    socket.socket.connect = _guarded(socket.socket.connect)
+    socket.socket.connect_ex = _guarded(socket.socket.connect_ex)
+
+
+@pytest.fixture(autouse=True)
+def loopback_only():
+    """Fails the test if its process tried to connect beyond loopback, even if the code under
+    test caught the error."""
+    FOREIGN_CONNECTIONS.clear()
+    yield
+    if FOREIGN_CONNECTIONS:
+        refused = ", ".join(FOREIGN_CONNECTIONS)
+        FOREIGN_CONNECTIONS.clear()
+        pytest.fail(f"the test connected beyond loopback: {refused}")

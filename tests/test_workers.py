@@ -4,9 +4,11 @@
   the sampler: every stored trajectory is one worker's episode, and HER goals come from it.
 - The workers act with the learner's current weights.
 - ``collector.backend=ray`` end to end on a local Ray cluster that this module starts (loopback,
-  2 CPUs): the same logs as the local backend, and the run leaves the cluster as it found it.
+  2 CPUs): the same logs as the local backend, and the run leaves the cluster as it found it;
+  a local instance is on 127.0.0.1 only.
 - A worker that dies is named, with the env, and the run stops with a checkpoint; an address
-  that does not answer fails within its timeout, naming it; no Ray gives an install hint.
+  that does not answer (a local socket that never does) fails at its deadline, naming it; no
+  Ray gives an install hint.
 """
 
 from __future__ import annotations
@@ -37,12 +39,11 @@ T = 50  # FetchReach horizon
 @pytest.fixture(scope="module")
 def ray_cluster():
     """A local 2-CPU Ray cluster on loopback; yields its address (host:port)."""
-    ray.init(
+    workers.start_local_ray(
         num_cpus=2,
         include_dashboard=False,
         log_to_driver=False,
         object_store_memory=200 * 2**20,
-        _node_ip_address="127.0.0.1",
     )
     try:
         yield ray.get_runtime_context().gcs_address
@@ -256,17 +257,77 @@ def test_a_dead_worker_is_named_and_the_run_stops_with_a_checkpoint(tmp_path, ba
     assert state["epoch"] == 0 and state["cycle"] >= 1
 
 
-def test_an_unreachable_ray_address_fails_within_its_timeout():
-    address = "ray.address=10.255.255.1:6379"  # this sandbox's proxy accepts any TCP connect
-    cfg = compose("collector.backend=ray", address, "ray.connect_timeout_s=2")
-    start = time.monotonic()
-    with pytest.raises(ConnectionError, match=r"ray.address='10.255.255.1:6379'"):
+@pytest.fixture
+def silent_listener():
+    """``127.0.0.1:PORT`` of a socket that listens and never accepts or answers: the TCP
+    connect succeeds through the backlog, any handshake then waits for ever."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.listen(8)
+        yield f"127.0.0.1:{sock.getsockname()[1]}"
+
+
+@pytest.fixture
+def chatty_listener():
+    """``127.0.0.1:PORT`` of a server that answers every connection with an HTTP/1.1 line."""
+    import socket
+    import threading
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(8)
+
+    def serve():
+        try:
+            conn, _ = sock.accept()
+        except OSError:  # closed by the fixture
+            return
+        with conn:
+            conn.sendall(b"HTTP/1.1 400 Bad Request\r\n\r\n")
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    yield f"127.0.0.1:{sock.getsockname()[1]}"
+    sock.close()
+    thread.join(5)
+
+
+def test_a_ray_address_that_never_answers_fails_at_its_deadline(silent_listener):
+    address = f"ray.address={silent_listener}"
+    cfg = compose("collector.backend=ray", address, "ray.connect_timeout_s=1")
+    with pytest.raises(
+        ConnectionError,
+        match=rf"ray.address='{silent_listener}': no Ray head answered within 1 s \(TimeoutError",
+    ):
         workers.connect_ray(cfg)
-    assert time.monotonic() - start < 10
+
+
+def test_a_ray_address_that_is_no_ray_head_or_refuses_is_named(chatty_listener):
+    cfg = compose("collector.backend=ray", f"ray.address={chatty_listener}")
+    with pytest.raises(
+        ConnectionError, match=rf"ray.address='{chatty_listener}'.*not an HTTP/2 \(gRPC\)"
+    ):
+        workers.connect_ray(cfg)
     with pytest.raises(ConnectionError, match=r"ray.address='127.0.0.1:1'.*ray start --head"):
         workers.connect_ray(compose("collector.backend=ray", "ray.address=127.0.0.1:1"))
     with pytest.raises(ValueError, match="ray.address='nohost'.*host:port"):
         workers.connect_ray(compose("collector.backend=ray", "ray.address=nohost"))
+
+
+def test_a_local_ray_instance_is_on_loopback_without_usage_stats(ray_cluster):
+    """The recipe's local instance (``ray.address=null``, via ``workers.start_local_ray``, as
+    the fixture) advertises and binds 127.0.0.1 only; usage stats are off."""
+    import ipaddress
+
+    from ray._common.usage import usage_lib
+
+    host = ray_cluster.rpartition(":")[0]
+    assert ipaddress.ip_address(host).is_loopback, ray_cluster
+    nodes = {node["NodeManagerAddress"] for node in ray.nodes()}
+    assert all(ipaddress.ip_address(ip).is_loopback for ip in nodes), nodes
+    assert not usage_lib.usage_stats_enabled()
 
 
 def test_ray_backend_without_ray_gives_an_install_hint(monkeypatch):

@@ -1,0 +1,53 @@
+"""The conftest guard: a socket connect beyond loopback is refused before anything is sent and
+fails the test; loopback and Unix sockets go through."""
+
+from __future__ import annotations
+
+import socket
+
+import conftest
+import pytest
+
+
+@pytest.mark.parametrize(
+    "family, address, allowed",
+    [
+        (socket.AF_INET, ("127.0.0.1", 80), True),
+        (socket.AF_INET, ("127.45.6.7", 80), True),
+        (socket.AF_INET, ("localhost", 80), True),
+        (socket.AF_INET6, ("::1", 80, 0, 0), True),
+        (socket.AF_INET6, ("::ffff:127.0.0.1", 80, 0, 0), True),
+        (socket.AF_UNIX, "/tmp/ray/session/sockets/raylet", True),
+        (socket.AF_INET, ("10.255.255.1", 6379), False),
+        (socket.AF_INET, ("192.168.1.1", 80), False),
+        (socket.AF_INET, ("172.16.0.1", 80), False),
+        (socket.AF_INET, ("192.0.2.2", 80), False),  # this host's own interface is not loopback
+        (socket.AF_INET, ("8.8.8.8", 53), False),
+        (socket.AF_INET6, ("2001:db8::1", 80, 0, 0), False),
+        (socket.AF_INET6, ("::ffff:10.0.0.1", 80, 0, 0), False),
+        (socket.AF_INET, ("example.invalid", 80), False),  # a name is not resolved
+    ],
+)
+def test_only_loopback_destinations_pass(family, address, allowed):
+    assert conftest.is_loopback_destination(family, address) is allowed
+
+
+def test_a_foreign_connect_is_refused_unsent_and_recorded(monkeypatch):
+    sent = []
+    guarded = conftest._guarded(lambda sock, address: sent.append(address))
+    with socket.socket() as sock:
+        with pytest.raises(conftest.ForeignAddressError, match="loopback only.*192.0.2.1"):
+            guarded(sock, ("192.0.2.1", 9))  # TEST-NET-1: refused before any packet
+        assert sent == []
+        assert conftest.FOREIGN_CONNECTIONS == ["('192.0.2.1', 9)"]
+        guarded(sock, ("127.0.0.1", 9))
+        assert sent == [("127.0.0.1", 9)]
+    conftest.FOREIGN_CONNECTIONS.clear()  # this test planted the record itself
+
+
+def test_the_guard_is_installed_on_every_socket():
+    assert hasattr(socket.socket.connect, "real") and hasattr(socket.socket.connect_ex, "real")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:  # UDP: connect sends nothing
+        with pytest.raises(conftest.ForeignAddressError):
+            sock.connect(("203.0.113.5", 9))
+    conftest.FOREIGN_CONNECTIONS.clear()
