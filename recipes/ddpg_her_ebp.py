@@ -37,6 +37,7 @@ from utils import (
     per_beta,
     prepare_run_dir,
     resolve_device,
+    resolve_threads,
     save_checkpoint,
     seed_everything,
     update_normalizers,
@@ -62,7 +63,7 @@ def main(cfg: DictConfig) -> None:
     run_dir, checkpoint = prepare_run_dir(cfg)
     device = resolve_device(cfg.device)
     logger = make_logger(cfg, run_dir, None if checkpoint is None else checkpoint["logger"])
-    torch.set_num_threads(cfg.threads)
+    torch.set_num_threads(resolve_threads(cfg.threads))
     seed_everything(cfg.seed)
 
     # ---- env (checked against its preset), agent, loss, optimisers, replay buffer
@@ -72,7 +73,7 @@ def main(cfg: DictConfig) -> None:
     actor, critic, exploration_policy, normalizers = make_agent(cfg, env, device)
     loss_module, target_updater = make_loss(cfg, actor, critic, max_action(env))
     env.close()
-    optimizers = make_optimizers(cfg, actor, critic)
+    optimizer = make_optimizers(cfg, actor, critic)  # actor and critic Adam, grouped
     rb = make_replay_buffer(cfg, reward_fn)
 
     # ---- collectors: training episodes with exploration, deterministic test episodes
@@ -95,7 +96,7 @@ def main(cfg: DictConfig) -> None:
     # ---- resume: learner, buffer, counters and RNG states (last, so nothing draws after them)
     progress = Progress()
     if checkpoint is not None:
-        progress = load_checkpoint(run_dir, checkpoint, loss_module, optimizers, rb)
+        progress = load_checkpoint(run_dir, checkpoint, loss_module, optimizer, rb)
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)  # this run's (resumed: epochs)
     interrupt.install()
     workers = cfg.collector.num_workers
@@ -134,11 +135,9 @@ def main(cfg: DictConfig) -> None:
                         rb.sampler.beta = per_beta(cfg, progress.updates)
                     batch = rb.sample()  # [batch_size], relabeled, on the buffer's device (CPU)
                     loss = loss_module(batch.to(device))
-                    for optimizer in optimizers:
-                        optimizer.zero_grad()
+                    optimizer.zero_grad()
                     (loss["loss_actor"] + loss["loss_value"]).backward()
-                    for optimizer in optimizers:
-                        optimizer.step()
+                    optimizer.step()
                     if cfg.sampler.name == "per":  # DDPGLoss's td_error is delta^2; PER: |delta|
                         rb.update_priority(batch["index"], loss["td_error"].sqrt().cpu())
                     progress.updates += 1
@@ -211,7 +210,7 @@ def main(cfg: DictConfig) -> None:
             pbar.set_postfix(summary)
             pbar.write(" ".join(f"{key}={value}" for key, value in summary.items()))
             progress.elapsed = time.perf_counter() - start
-            save_checkpoint(run_dir, cfg, progress, loss_module, optimizers, rb, logger)
+            save_checkpoint(run_dir, cfg, progress, loss_module, optimizer, rb, logger)
     except WorkerFailure as err:  # nothing of the failed cycle was stored: stop at the last one
         failure = err
     finally:
@@ -221,7 +220,7 @@ def main(cfg: DictConfig) -> None:
         sys.exit(f"{failure}.\nNo cycle had finished, so there is no checkpoint: start again.")
     if interrupt.requested or failure is not None:
         progress.elapsed = time.perf_counter() - start
-        save_checkpoint(run_dir, cfg, progress, loss_module, optimizers, rb, logger)
+        save_checkpoint(run_dir, cfg, progress, loss_module, optimizer, rb, logger)
         print(
             ("" if failure is None else f"{failure}.\n")
             + f"checkpoint saved at epoch {progress.epoch}, cycle {progress.cycle}: continue "

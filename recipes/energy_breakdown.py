@@ -2,9 +2,9 @@
 
     python recipes/energy_breakdown.py runs/hand_egg/ebp/seed1 [--out results/hand_egg]
 
-Reads the buffer a recipe run checkpointed (``RUN_DIR/buffer-*``, the latest), and recomputes
-``E_traj`` of every complete trajectory with ``TrajectoryEnergy`` on the stored achieved goals,
-three ways: as the run did (the preset of its ``config.yaml``), without the quaternion term
+Reads the buffer a recipe run checkpointed (``RUN_DIR/checkpoint.pt``, ``RUN_DIR/buffer``), and
+recomputes ``E_traj`` of every complete trajectory with ``TrajectoryEnergy`` on the stored
+achieved goals, three ways: as the run did (the preset of its ``config.yaml``), without the quaternion term
 (``quat=None``), and without the clip (``clip_max=None``). It prints and writes
 ``energy_breakdown.json``: the mean ``E_traj`` of each, the share of transitions at the clip, and
 the recomputed energy against the stored one (they must agree).
@@ -26,18 +26,30 @@ KEYS = ("achieved_goal", ("next", "achieved_goal"), ("next", "done"), ("collecto
 
 
 def complete_trajectories(run_dir: Path) -> TensorDict:
-    """The stored frames of the complete trajectories of the run's latest buffer, ``[n]``."""
-    buffers = sorted(run_dir.glob("buffer-*"))
-    if not buffers:
-        raise FileNotFoundError(f"{run_dir} holds no buffer-* checkpoint of a recipe run.")
-    storage = TensorDict.load_memmap(buffers[-1] / "storage")
-    length = json.loads((buffers[-1] / "storage" / "storage_metadata.json").read_text())["len"]
-    if length == storage.shape[0]:  # time order is storage order only until the ring wraps
-        raise ValueError(f"{buffers[-1]} is full (it may have wrapped): use a shorter run.")
-    frames = storage[:length].select(*KEYS, ("next", "trajectory_energy")).to_tensordict()
+    """The stored frames of the complete trajectories of the run's latest checkpoint, ``[n]``,
+    in time order (the chunks of ``buffer_checkpoint``, oldest first)."""
+    path = run_dir / "checkpoint.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} holds no checkpoint.pt of a recipe run.")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    manifest = checkpoint["progress"].get("buffer")
+    if manifest is None:
+        raise ValueError(f"{path} has no buffer manifest: it was written before 2026-12-15.")
+    chunks = [
+        TensorDict(
+            torch.load(run_dir / "buffer" / chunk["file"], weights_only=True),
+            batch_size=[chunk["stop"] - chunk["first"]],
+        ).select(*KEYS, ("next", "trajectory_energy"))
+        for chunk in manifest["chunks"]
+    ]
+    frames = torch.cat(chunks)
+    capacity = checkpoint["config"]["buffer_size"]
     ids = frames["collector", "traj_ids"].reshape(-1)
-    ended = ids[frames["next", "done"].reshape(-1)]
-    return frames[torch.isin(ids, ended)]
+    keep = torch.isin(ids, ids[frames["next", "done"].reshape(-1)])  # ended
+    if frames.shape[0] > capacity:  # the ring buffer wrapped: the oldest frames are gone
+        keep[: frames.shape[0] - capacity] = False
+        keep &= ids != ids[frames.shape[0] - capacity]  # that trajectory lost its head
+    return frames[keep]
 
 
 def energies(frames: TensorDict, **params) -> tuple[torch.Tensor, torch.Tensor]:

@@ -24,6 +24,7 @@ from torchrl_ebp.envs import UnknownEnvError, make_goal_env
 # isort: split
 import numpy as np
 import torch
+from buffer_checkpoint import load_buffer, remove_unlisted, save_buffer
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -31,7 +32,7 @@ from torch import nn
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import TransformedEnv
 from torchrl.modules import MLP, AdditiveGaussianModule, EGreedyModule, TanhModule, ValueOperator
-from torchrl.objectives import DDPGLoss, SoftUpdate
+from torchrl.objectives import DDPGLoss, SoftUpdate, group_optimizers
 from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
 from torchrl.record.loggers import Logger, get_logger
@@ -472,12 +473,24 @@ def make_loss(cfg: DictConfig, actor, critic, max_action: float):
     return loss, SoftUpdate(loss, eps=cfg.optim.polyak)
 
 
-def make_optimizers(cfg: DictConfig, actor, critic):
-    """Adam on the actor's and the critic's parameters (the normaliser buffers are not trained)."""
-    return (
-        torch.optim.Adam(actor.parameters(), lr=cfg.optim.actor_lr),
-        torch.optim.Adam(critic.parameters(), lr=cfg.optim.critic_lr),
+def make_optimizers(cfg: DictConfig, actor, critic) -> torch.optim.Optimizer:
+    """Adam on the actor's and on the critic's parameters (the normaliser buffers are not
+    trained), as one optimizer (``group_optimizers``): one ``zero_grad`` and one fused step per
+    update."""
+    return group_optimizers(
+        torch.optim.Adam(actor.parameters(), lr=cfg.optim.actor_lr, fused=True),
+        torch.optim.Adam(critic.parameters(), lr=cfg.optim.critic_lr, fused=True),
     )
+
+
+def resolve_threads(threads) -> int:
+    """``threads``: ``auto`` is every core this process may run on (collector workers wait
+    while the learner updates, so the updates get them all); an int >= 1 is taken as it is."""
+    if threads == "auto":
+        return len(os.sched_getaffinity(0))
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads={threads!r}: expected auto or an int >= 1.")
+    return threads
 
 
 # ====================================================================
@@ -498,6 +511,7 @@ class Progress:
     # energy E_traj of every episode collected so far that is still in the buffer
     episode_energy: torch.Tensor = dataclasses.field(default_factory=lambda: torch.zeros(0))
     epoch_sums: dict = dataclasses.field(default_factory=dict)
+    buffer: dict | None = None  # the manifest of the buffer's last checkpoint (buffer_checkpoint)
 
     def state_dict(self) -> dict:
         """Plain values (sums as floats), loadable on any device with ``Progress(**state)``."""
@@ -618,23 +632,22 @@ def _flat_diff(a: dict, b: dict, prefix: str = ""):
 
 
 def save_checkpoint(
-    run_dir: Path, cfg: DictConfig, progress: Progress, loss, optimizers, rb, logger
+    run_dir: Path, cfg: DictConfig, progress: Progress, loss, optimizer, rb, logger
 ) -> None:
-    """Learner, optimisers (normaliser stats are loss buffers), buffer, RNG states, counters.
+    """Learner, optimiser (normaliser stats are loss buffers), buffer, RNG states, counters.
 
-    The buffer goes to ``buffer-<cycles>`` and ``checkpoint.pt`` is replaced atomically once it
-    is complete, so a crash while saving leaves the previous checkpoint usable.
+    The buffer's new rows since the last checkpoint, its sampler and its writer go to
+    ``run_dir/buffer`` (:mod:`buffer_checkpoint`: every env step is stored once, so the rows
+    written are ``progress.env_steps``); ``checkpoint.pt``, which lists them, is replaced
+    atomically once they are complete, so a crash while saving leaves the previous checkpoint
+    and its files usable.
     """
-    buffer_dir = f"buffer-{progress.epoch * cfg.cycles + progress.cycle:07d}"
-    if not (run_dir / buffer_dir).exists():  # else: that very state is already saved
-        rb.dumps(run_dir / f"{buffer_dir}.tmp")
-        os.replace(run_dir / f"{buffer_dir}.tmp", run_dir / buffer_dir)
+    progress.buffer = save_buffer(rb, run_dir, progress.env_steps, progress.buffer)
     state = dict(
         config=OmegaConf.to_container(cfg, resolve=True),
-        buffer_dir=buffer_dir,
         progress=progress.state_dict(),
         loss=loss.state_dict(),
-        optimizers=[optimizer.state_dict() for optimizer in optimizers],
+        optimizer=optimizer.state_dict(),
         logger=logger.state_dict(),
         rng=dict(
             torch=torch.get_rng_state(),
@@ -645,24 +658,24 @@ def save_checkpoint(
     )
     torch.save(state, run_dir / f"{CHECKPOINT}.tmp")
     os.replace(run_dir / f"{CHECKPOINT}.tmp", run_dir / CHECKPOINT)
-    for old in run_dir.glob("buffer-*"):
-        if old.name != buffer_dir:
-            shutil.rmtree(old)
+    remove_unlisted(run_dir, progress.buffer)
+    for old in run_dir.glob("buffer-*"):  # whole-buffer dumps of checkpoints before 2026-12-15
+        shutil.rmtree(old)
 
 
-def load_checkpoint(run_dir: Path, checkpoint: dict, loss, optimizers, rb) -> Progress:
+def load_checkpoint(run_dir: Path, checkpoint: dict, loss, optimizer, rb) -> Progress:
     """Restores what :func:`save_checkpoint` wrote; returns the progress to continue from."""
     loss.load_state_dict(checkpoint["loss"])
-    for optimizer, state in zip(optimizers, checkpoint["optimizers"], strict=True):
-        optimizer.load_state_dict(state)
-    rb.loads(run_dir / checkpoint["buffer_dir"])
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    progress = Progress(**checkpoint["progress"])
+    load_buffer(rb, run_dir, progress.buffer)
     rng = checkpoint["rng"]
     torch.set_rng_state(rng["torch"])
     np.random.set_state(rng["numpy"])
     random.setstate(rng["python"])
     if rng["cuda"] is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(rng["cuda"])
-    return Progress(**checkpoint["progress"])
+    return progress
 
 
 class GracefulInterrupt:

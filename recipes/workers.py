@@ -27,7 +27,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.collectors.distributed import RayCollector
 from torchrl.envs.utils import ExplorationType
 from torchrl.weight_update import SharedMemWeightSyncScheme
-from utils import env_maker
+from utils import env_maker, resolve_threads
 
 from torchrl_ebp.trajectories import episode_starts
 
@@ -121,7 +121,7 @@ def make_collector(
         [make] * workers,
         policy,
         cat_results=-1,
-        num_threads=cfg.threads,  # of this process; each worker gets one
+        num_threads=resolve_threads(cfg.threads),  # of this process; each worker gets one
         weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
         **local,
     )

@@ -51,7 +51,9 @@ def checkpoint(run_dir: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def utils():
-    """recipes/utils.py, imported under a name of its own."""
+    """recipes/utils.py, imported under a name of its own (its sibling modules from recipes/)."""
+    if str(ROOT / "recipes") not in sys.path:
+        sys.path.insert(0, str(ROOT / "recipes"))
     spec = importlib.util.spec_from_file_location(
         "ddpg_her_ebp_utils", ROOT / "recipes" / "utils.py"
     )

@@ -9,7 +9,8 @@ defaults:
 
 seed: 1
 device: auto              # auto (CUDA when present) | cpu | cuda | cuda:N: the learner's device
-threads: 1                # torch threads of the learner process (1: fastest on a busy 2-core box)
+threads: auto             # torch threads of the learner: auto = every core (the workers wait while
+                          # it updates); 1 when two runs share a 2-core box
 run_dir: runs/${env.name}/${sampler.name}/seed${seed}   # logs, config.yaml, checkpoint
 resume: null              # the run_dir of an earlier run: continue it from its checkpoint
 

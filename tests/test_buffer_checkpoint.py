@@ -1,0 +1,128 @@
+"""recipes/buffer_checkpoint.py: each checkpoint writes only the new rows, a buffer rebuilt from
+the chunks equals the one saved (storage, sampler, writer: equal next batches), through ring
+wraps, and a save killed before its checkpoint leaves the previous one whole."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_ebp import EnergyPrioritizedSampler, HERPrioritizedSampler, IndexSelectStorage
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+import buffer_checkpoint as bc  # noqa: E402
+
+T = 5  # every episode is 5 frames; trajectory ids count episodes
+
+
+def buffer(capacity: int, sampler: str = "ebp", storage=IndexSelectStorage):
+    her = dict(reward_fn=lambda ag, g: -(torch.linalg.norm(ag - g, dim=-1) > 0.05).float())
+    if sampler == "per":
+        made = HERPrioritizedSampler(**her, max_capacity=capacity, alpha=0.6, beta=0.4)
+    else:
+        made = EnergyPrioritizedSampler(**her)
+    return TensorDictReplayBuffer(storage=storage(capacity), sampler=made, batch_size=8)
+
+
+def episodes(make_frames, first: int, n: int):
+    """``n`` episodes of ``T`` frames numbered from ``first``; energy 1 + id % 5."""
+    return make_frames([[T] * n], first_id=first)
+
+
+def fill(rb, make_frames, counts):
+    written, episode = [], 0
+    for n in counts:
+        rb.extend(episodes(make_frames, episode, n))
+        episode += n
+        written.append(episode * T)
+    return written
+
+
+def assert_same_buffer(a, b):
+    assert len(a) == len(b)
+    n = len(a)
+    rows = torch.arange(n)
+    assert (a.storage.get(rows) == b.storage.get(rows)).all()
+    torch.manual_seed(7)
+    first = a.sample()
+    torch.manual_seed(7)
+    second = b.sample()
+    assert (first == second).all()
+
+
+@pytest.mark.parametrize("sampler", ["ebp", "per"])
+def test_each_save_writes_only_the_new_rows_and_loads_back(tmp_path, make_frames, sampler):
+    rb = buffer(100, sampler)
+    manifest = None
+    for rows in fill(rb, make_frames, [2, 3]):  # 10, then 25 frames
+        manifest = bc.save_buffer(rb, tmp_path, rows, manifest)
+    assert [(c["first"], c["stop"]) for c in manifest["chunks"]] == [(0, 10), (10, 25)]
+    second = torch.load(tmp_path / "buffer" / manifest["chunks"][1]["file"], weights_only=True)
+    ids = second["collector"]["traj_ids"]
+    assert ids.tolist() == [2] * 5 + [3] * 5 + [4] * 5  # episodes 2-4 only, in order
+    fresh = buffer(100, sampler)
+    bc.load_buffer(fresh, tmp_path, manifest)
+    assert_same_buffer(rb, fresh)
+
+
+def test_ring_wraps_keep_the_live_chunks_and_rebuild_the_same_buffer(tmp_path, make_frames):
+    """Capacity 12, extends of 10 frames. Saved at 10 frames, then at 30 (two extends: only
+    frames 18-29 are still stored, frame 0-9's chunk is wholly overwritten and dropped), then at
+    40 (frames 28-39 stored: the 18-29 chunk is kept for its last two)."""
+    rb = buffer(12)
+    manifest, spans, episode = None, [], 0
+    for extends in (1, 2, 1):
+        for _ in range(extends):
+            rb.extend(episodes(make_frames, episode, 2))
+            episode += 2
+        manifest = bc.save_buffer(rb, tmp_path, episode * T, manifest)
+        spans.append([(c["first"], c["stop"]) for c in manifest["chunks"]])
+        fresh = buffer(12)
+        bc.load_buffer(fresh, tmp_path, manifest)
+        assert_same_buffer(rb, fresh)
+    assert spans == [[(0, 10)], [(18, 30)], [(18, 30), (30, 40)]]
+    bc.remove_unlisted(tmp_path, manifest)
+    files = sorted(p.name for p in (tmp_path / "buffer").iterdir())
+    assert files == [c["file"] for c in manifest["chunks"]] + [manifest["state"]]
+    # frame k is in slot k % 12: slot 0 holds frame 36 (episode 7), slot 5 frame 29 (episode 5)
+    ids = fresh.storage.get(torch.tensor([0, 5]))["collector", "traj_ids"]
+    assert ids.tolist() == [7, 5]
+
+
+def test_a_save_killed_before_its_checkpoint_leaves_the_previous_one_whole(
+    tmp_path, make_frames
+):
+    rb = buffer(100)
+    rows = fill(rb, make_frames, [2])
+    kept = bc.save_buffer(rb, tmp_path, rows[-1], None)
+    kept_copy = buffer(100)
+    bc.load_buffer(kept_copy, tmp_path, kept)
+    rb.extend(episodes(make_frames, 2, 2))
+    bc.save_buffer(rb, tmp_path, 20, kept)  # ... and the process dies before checkpoint.pt
+    bc.remove_unlisted(tmp_path, kept)  # the next save of the resumed run clears its files
+    assert sorted(p.name for p in (tmp_path / "buffer").iterdir()) == sorted(
+        [kept["chunks"][0]["file"], kept["state"]]
+    )
+    resumed = buffer(100)
+    bc.load_buffer(resumed, tmp_path, kept)
+    assert_same_buffer(kept_copy, resumed)
+    assert len(resumed) == 10
+
+
+def test_a_stock_storage_round_trips_too(tmp_path, make_frames):
+    rb = buffer(40, storage=LazyTensorStorage)
+    manifest = bc.save_buffer(rb, tmp_path, fill(rb, make_frames, [3])[-1], None)
+    fresh = buffer(40, storage=LazyTensorStorage)
+    bc.load_buffer(fresh, tmp_path, manifest)
+    assert_same_buffer(rb, fresh)
+
+
+def test_rows_behind_the_previous_checkpoint_are_refused(tmp_path, make_frames):
+    rb = buffer(40)
+    manifest = bc.save_buffer(rb, tmp_path, fill(rb, make_frames, [2])[-1], None)
+    with pytest.raises(ValueError, match="rows=5: fewer than the 10"):
+        bc.save_buffer(rb, tmp_path, 5, manifest)
