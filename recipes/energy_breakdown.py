@@ -4,10 +4,10 @@
 
 Reads the buffer a recipe run checkpointed (``RUN_DIR/checkpoint.pt``, ``RUN_DIR/buffer``), and
 recomputes ``E_traj`` of every complete trajectory with ``TrajectoryEnergy`` on the stored
-achieved goals, three ways: as the run did (the preset of its ``config.yaml``), without the quaternion term
-(``quat=None``), and without the clip (``clip_max=None``). It prints and writes
-``energy_breakdown.json``: the mean ``E_traj`` of each, the share of transitions at the clip, and
-the recomputed energy against the stored one (they must agree).
+achieved goals, three ways: as the run did (the preset of its ``config.yaml``), without the
+quaternion term (``quat=None``), and without the clip (``clip_max=None``). It prints and writes
+``energy_breakdown.json``: the mean ``E_traj`` of each, the share of transitions at the clip,
+and the recomputed energy against the stored one (they must agree).
 """
 
 from __future__ import annotations
