@@ -39,8 +39,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import sys
+import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -54,16 +56,18 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before torchrl)
 import workers  # noqa: E402  (recipes/workers.py)
+from bare_ddpg_her import BareDDPGHER  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 from machine import machine_info  # noqa: E402
 
 ARMS = ("uniform", "ebp", "per")
 PHASES = ("collect", "sample", "update")
-FULL = dict(env="fetch_push", epochs=1, cycles=10, episodes_per_cycle=2, batches=40,
-            batch_size=256, buffer_size=1_000_000, warmup=1)
+EPOCH_PHASES = ("test", "checkpoint")  # once per epoch, after its cycles
+FULL = dict(env="fetch_push", epochs=1, cycles=50, episodes_per_cycle=2, batches=40,
+            batch_size=256, buffer_size=1_000_000, warmup=1, eval_episodes=10, threads="auto")
 QUICK = dict(env="fetch_reach", epochs=1, cycles=1, episodes_per_cycle=1, batches=2,
-             batch_size=32, buffer_size=1000, warmup=0)
+             batch_size=32, buffer_size=1000, warmup=0, eval_episodes=1, threads=1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -74,10 +78,12 @@ QUICK = dict(env="fetch_reach", epochs=1, cycles=1, episodes_per_cycle=1, batche
 def recipe_config(sampler: str, sched: dict, seed: int):
     """The recipe's Hydra config (recipes/config) with the benchmark's schedule as overrides."""
     overrides = [
-        f"env={sched['env']}", f"sampler={sampler}", f"seed={seed}", "device=cpu", "threads=1",
+        f"env={sched['env']}", f"sampler={sampler}", f"seed={seed}", "device=cpu",
+        f"threads={sched['threads']}",
         "collector.num_workers=1", f"epochs={sched['epochs']}", f"cycles={sched['cycles']}",
         f"episodes_per_cycle={sched['episodes_per_cycle']}", f"batches={sched['batches']}",
         f"batch_size={sched['batch_size']}", f"buffer_size={sched['buffer_size']}",
+        f"eval_episodes={sched['eval_episodes']}",
     ]
     with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
         return compose(config_name="config", overrides=overrides)
@@ -98,12 +104,19 @@ class RecipeArm:
         max_u = float(env.action_spec_unbatched.space.high.max())
         env.close()
         self.loss, self.target_updater = recipe.make_loss(cfg, self.actor, critic, max_u)
-        self.optimizers = recipe.make_optimizers(cfg, self.actor, critic)
+        self.optimizer = recipe.make_optimizers(cfg, self.actor, critic)
         self.rb = recipe.make_replay_buffer(cfg, reward_fn)
+        self.energy = recipe.make_energy(cfg.env)
         self.collector = workers.make_collector(
             cfg, exploration, episodes=cfg.episodes_per_cycle, deterministic=False,
             device=self.device)
         self.batches = iter(self.collector)
+        self.evaluator = workers.make_collector(
+            cfg, self.actor, episodes=cfg.eval_episodes, deterministic=True, device=self.device)
+        self.test_batches = iter(self.evaluator)
+        self.run_dir = Path(tempfile.mkdtemp(prefix=f"training_overhead_{sampler}_"))
+        self.logger = recipe.make_logger(cfg, self.run_dir, None)
+        self.progress = recipe.Progress()
         self.env_steps = self.updates = 0
         self.updates_per_cycle = recipe.updates_per_cycle(cfg)  # as the recipe's loop
         self.times: dict[str, list[float]] = defaultdict(list)  # phase -> seconds per cycle
@@ -114,6 +127,9 @@ class RecipeArm:
         episodes = workers.collect(
             self.collector, self.batches, seed=cfg.seed + self.env_steps,
             episodes=cfg.episodes_per_cycle, role="training", env_id=cfg.env.id)
+        e0 = time.perf_counter()
+        episodes = self.energy(workers.number_episodes(episodes, self.env_steps // cfg.env.horizon))
+        energy = time.perf_counter() - e0
         rb.extend(episodes)
         recipe.update_normalizers(self.normalizers, episodes, cfg)
         self.env_steps += episodes.numel()
@@ -128,11 +144,9 @@ class RecipeArm:
             batch = rb.sample()
             t1 = time.perf_counter()
             loss = self.loss(batch.to(self.device))
-            for optimizer in self.optimizers:
-                optimizer.zero_grad()
+            self.optimizer.zero_grad()
             (loss["loss_actor"] + loss["loss_value"]).backward()
-            for optimizer in self.optimizers:
-                optimizer.step()
+            self.optimizer.step()
             if per:
                 rb.update_priority(batch["index"], loss["td_error"].sqrt().cpu())
             self.updates += 1
@@ -145,11 +159,66 @@ class RecipeArm:
             for phase, seconds in zip(PHASES, (collect, sample, update), strict=True):
                 self.times[phase].append(seconds)
             self.times["total"].append(collect + sample + update)
+            self.times["energy"].append(energy)
             self.times["env_steps"].append(episodes.numel())
             self.times["updates"].append(self.updates_per_cycle)
 
+    def end_epoch(self, epoch: int) -> None:
+        """The recipe's end of epoch, timed: test episodes, then a checkpoint."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        workers.collect(self.evaluator, self.test_batches, seed=cfg.seed + 10**9 + epoch,
+                        episodes=cfg.eval_episodes, role="test", env_id=cfg.env.id)
+        t1 = time.perf_counter()
+        self.progress.env_steps = self.env_steps
+        recipe.save_checkpoint(self.run_dir, cfg, self.progress, self.loss, self.optimizer,
+                               self.rb, self.logger)
+        t2 = time.perf_counter()
+        self.times["test"].append(t1 - t0)
+        self.times["checkpoint"].append(t2 - t1)
+
     def close(self) -> None:
-        workers.shutdown(self.collector)
+        workers.shutdown(self.collector, self.evaluator)
+        shutil.rmtree(self.run_dir, ignore_errors=True)
+
+
+class BareArm:
+    """``bare_ddpg_her.BareDDPGHER`` (plain tensors, gymnasium envs) on the same schedule."""
+
+    name = "bare"
+
+    def __init__(self, cfg, seed: int, num_envs: int):
+        self.cfg = cfg
+        self.learner = BareDDPGHER(
+            cfg.env.id, seed=seed, episodes=cfg.episodes_per_cycle,
+            batches=recipe.updates_per_cycle(cfg), batch_size=cfg.batch_size,
+            buffer_size=cfg.buffer_size, gamma=cfg.env.gamma, horizon=cfg.env.horizon,
+            num_envs=num_envs, eval_episodes=cfg.eval_episodes)
+        self.times = self.learner.times
+        self.run_dir = Path(tempfile.mkdtemp(prefix="training_overhead_bare_"))
+
+    def cycle(self, timed: bool = True) -> None:
+        self.learner.cycle()
+        if not timed:
+            for phase in PHASES:
+                self.times[phase].pop()
+            return
+        self.times.setdefault("total", []).append(sum(self.times[p][-1] for p in PHASES))
+        self.times.setdefault("env_steps", []).append(
+            self.cfg.episodes_per_cycle * self.cfg.env.horizon)
+        self.times.setdefault("updates", []).append(self.learner.batches)
+
+    def end_epoch(self, epoch: int) -> None:
+        t0 = time.perf_counter()
+        self.learner.test()
+        t1 = time.perf_counter()
+        self.learner.checkpoint(self.run_dir / "checkpoint.pt")
+        self.times.setdefault("test", []).append(t1 - t0)
+        self.times.setdefault("checkpoint", []).append(time.perf_counter() - t1)
+
+    def close(self) -> None:
+        self.learner.close()
+        shutil.rmtree(self.run_dir, ignore_errors=True)
 
 
 class SB3Arm:
@@ -216,6 +285,9 @@ class SB3Arm:
             self.times["env_steps"].append(self.model.num_timesteps - steps)
             self.times["updates"].append(self.model._n_updates - updates)
 
+    def end_epoch(self, epoch: int) -> None:  # SB3's learn() has no test or checkpoint here
+        pass
+
     def close(self) -> None:
         self.model.env.close()
 
@@ -256,10 +328,46 @@ def arm_record(arm, epochs: int) -> dict:
     return record
 
 
+def epoch_record(arm, epochs: int) -> dict:
+    """Seconds per epoch of every phase, the end-of-epoch ones included, and their sum."""
+    phases = [p for p in (*PHASES, "train", *EPOCH_PHASES) if arm.times.get(p)]
+    seconds = {p: sum(arm.times[p]) / epochs for p in phases}
+    record = {"seconds_per_epoch": seconds, "total": sum(seconds.values())}
+    if arm.times.get("energy"):
+        record["energy_share_of_collect"] = sum(arm.times["energy"]) / sum(arm.times["collect"])
+    return record
+
+
 def _target(name: str, value: float, op: str, threshold: float, note: str) -> dict:
     ok = value <= threshold if op == "<=" else value >= threshold
     return {"name": name, "value": value, "op": op, "threshold": threshold,
             "status": "PASS" if ok else "MISS", "note": note}
+
+
+def loop_report(arms, sb3, bare, epochs: int) -> dict:
+    """Whole epochs (cycles + test episodes + checkpoint) and the fast-loop targets."""
+    rows = {arm.name: epoch_record(arm, epochs) for arm in (*arms, bare, sb3)}
+    ebp, uniform, floor = rows["ebp"], rows["uniform"], rows["bare"]
+    sb3_steps = arm_record(sb3, epochs)["env_steps_per_s"]
+    ebp_steps = sum(arms[1].times["env_steps"]) / (ebp["total"] * epochs)
+    bare_steps = sum(bare.times["env_steps"]) / (floor["total"] * epochs)
+    sb3_end_to_end = sum(sb3.times["env_steps"]) / sum(sb3.times["total"])
+    targets = [
+        _target("recipe_epoch_vs_bare_pytorch", ebp["total"] / floor["total"], "<=", 1.0,
+                "recipe = ebp arm; bare = bare_ddpg_her.py, same schedule, threads, test and "
+                "checkpoint (the bare arm rewrites its filled buffer)"),
+        _target("ebp_epoch_vs_uniform", ebp["total"] / uniform["total"], "<=", 1.03,
+                "whole epochs, test episodes and checkpoint included"),
+        _target("energy_share_of_collect", ebp["energy_share_of_collect"], "<=", 0.05,
+                "TrajectoryEnergy on the collected episodes (batch mode)"),
+        _target("checkpoint_share_of_epoch", ebp["seconds_per_epoch"]["checkpoint"]
+                / ebp["total"], "<=", 0.02, "buffer_checkpoint: only the new rows"),
+        _target("recipe_end_to_end_env_steps_vs_sb3", ebp_steps / sb3_end_to_end, ">=", 1.5,
+                "env steps per second of whole epochs (SB3: collect + train, no test or "
+                "checkpoint)"),
+    ]
+    return {"epochs": rows, "bare_env_steps_per_s_end_to_end": bare_steps,
+            "sb3_collect_env_steps_per_s": sb3_steps, "targets": targets}
 
 
 def build_report(args, sched, arms, sb3, load_before, wall_s) -> dict:
@@ -345,6 +453,15 @@ def print_report(report: dict) -> None:
     print(f"\n{'target':34} {'value':>7}  {'threshold':>10}  status")
     for t in report["targets"]:
         print(f"{t['name']:34} {t['value']:7.3f}  {t['op']} {t['threshold']:7.2f}  {t['status']}")
+    loop = report.get("loop")
+    if loop is None:
+        return
+    print("\nwhole epochs (s per epoch):")
+    for name, rec in loop["epochs"].items():
+        phases = " ".join(f"{p}={v:.2f}" for p, v in rec["seconds_per_epoch"].items())
+        print(f"{name:8} total={rec['total']:7.2f}  {phases}")
+    for t in loop["targets"]:
+        print(f"{t['name']:34} {t['value']:7.3f}  {t['op']} {t['threshold']:7.2f}  {t['status']}")
 
 
 def plot(report: dict, path: Path) -> None:
@@ -385,12 +502,16 @@ def parse_args(argv=None):
                         help="CI smoke size: FetchReach, 1 cycle, 2 updates of batch 32")
     parser.add_argument("--env", help=f"recipe env preset ({FULL['env']})")
     for key in ("epochs", "cycles", "episodes_per_cycle", "batches", "batch_size",
-                "buffer_size", "warmup"):
+                "buffer_size", "warmup", "eval_episodes"):
         parser.add_argument(f"--{key.replace('_', '-')}", type=int, dest=key,
                             help=f"default {FULL[key]} ({QUICK[key]} with --quick)")
+    parser.add_argument("--threads", help="torch threads of every arm: auto (every core, the "
+                        "recipe's default) or N; default auto (1 with --quick)")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results",
-                        help="folder for training_overhead.json and .png")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for training_overhead.json and .png (default "
+                             "benchmarks/results; with --quick a temporary folder, so a smoke "
+                             "run never overwrites the committed results)")
     return parser.parse_args(argv)
 
 
@@ -398,14 +519,20 @@ def main(argv=None) -> None:
     args = parse_args(argv)
     sched = dict(QUICK if args.quick else FULL)
     for key in sched:
-        if getattr(args, key) is not None:
+        if getattr(args, key, None) is not None:
             sched[key] = getattr(args, key)
-    torch.set_num_threads(1)
+    if sched["threads"] != "auto":
+        sched["threads"] = int(sched["threads"])
+    if args.out is None:
+        args.out = (Path(tempfile.mkdtemp(prefix="training_overhead_quick_")) if args.quick
+                    else ROOT / "benchmarks" / "results")
+    torch.set_num_threads(recipe.resolve_threads(sched["threads"]))
     load_before = list(os.getloadavg())
     start = time.perf_counter()
     arms = [RecipeArm(name, sched, args.seed) for name in ARMS]
     sb3 = SB3Arm(arms[0].cfg, args.seed)
-    everyone = [*arms, sb3]
+    bare = BareArm(arms[0].cfg, args.seed, num_envs=1)
+    everyone = [*arms, sb3, bare]
     try:
         for _ in range(sched["warmup"]):
             for arm in everyone:
@@ -416,10 +543,14 @@ def main(argv=None) -> None:
                 arm.cycle()
             print(f"cycle {i + 1}/{sched['epochs'] * sched['cycles']}: " + " ".join(
                 f"{a.name}={a.times['total'][-1]:.2f}s" for a in everyone), flush=True)
+            if (i + 1) % sched["cycles"] == 0:
+                for arm in everyone[k:] + everyone[:k]:
+                    arm.end_epoch(i // sched["cycles"])
     finally:
         for arm in everyone:
             arm.close()
     report = build_report(args, sched, arms, sb3, load_before, time.perf_counter() - start)
+    report["loop"] = loop_report(arms, sb3, bare, sched["epochs"])
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "training_overhead.json").write_text(json.dumps(report, indent=2) + "\n")
     plot(report, args.out / "training_overhead.png")

@@ -28,6 +28,7 @@ from utils import (
     check_env,
     load_checkpoint,
     make_agent,
+    make_energy,
     make_env,
     make_logger,
     make_loss,
@@ -75,6 +76,7 @@ def main(cfg: DictConfig) -> None:
     env.close()
     optimizer = make_optimizers(cfg, actor, critic)  # actor and critic Adam, grouped
     rb = make_replay_buffer(cfg, reward_fn)
+    add_energy = make_energy(cfg.env)  # E_traj of collected episodes (TrajectoryEnergy, batch)
 
     # ---- collectors: training episodes with exploration, deterministic test episodes
     interrupt = GracefulInterrupt()
@@ -114,7 +116,8 @@ def main(cfg: DictConfig) -> None:
     try:
         while progress.epoch < cfg.epochs and not interrupt.requested:
             while progress.cycle < cfg.cycles and not interrupt.requested:
-                # 1. collect whole episodes from every worker, store them, update the normalisers
+                # 1. collect whole episodes from every worker, number them, add their energy,
+                #    store them, update the normalisers
                 t0 = time.perf_counter()
                 episodes = collect(  # [workers * episodes_per_cycle * T]
                     collector,
@@ -124,7 +127,8 @@ def main(cfg: DictConfig) -> None:
                     role="training",
                     env_id=cfg.env.id,
                 )
-                rb.extend(number_episodes(episodes, progress.episodes))
+                episodes = add_energy(number_episodes(episodes, progress.episodes))
+                rb.extend(episodes)
                 update_normalizers(normalizers, episodes, cfg)
                 progress.add_episodes(episodes, buffer_episodes)
                 t1 = time.perf_counter()

@@ -43,6 +43,7 @@ from torchrl_ebp.normalizers import RunningNormalizer
 from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
 from torchrl_ebp.storage import IndexSelectStorage
 from torchrl_ebp.trajectories import episode_starts
+from torchrl_ebp.transforms import TrajectoryEnergy
 
 CONFIG_DIR = Path(__file__).parent / "config"
 CHECKPOINT = "checkpoint.pt"
@@ -90,11 +91,20 @@ def seed_everything(seed: int) -> None:
 
 
 def env_maker(env_cfg: DictConfig) -> Callable[[], TransformedEnv]:
-    """A picklable :func:`~torchrl_ebp.envs.make_goal_env` for the preset ``env_cfg``.
+    """A picklable :func:`~torchrl_ebp.envs.make_goal_env` for the preset ``env_cfg``, without
+    the streaming energy (:func:`make_energy` computes it on the collected episodes).
 
     Collector processes and Ray actors unpickle it, so it refers to the package only.
     """
-    return functools.partial(make_goal_env, env_cfg.id, OmegaConf.to_container(env_cfg.energy))
+    energy = OmegaConf.to_container(env_cfg.energy)
+    return functools.partial(make_goal_env, env_cfg.id, energy, stream_energy=False)
+
+
+def make_energy(env_cfg: DictConfig) -> TrajectoryEnergy:
+    """The preset's trajectory energy, for collected episodes: ``make_energy(cfg.env)(batch)``
+    writes ``("next", "transition_energy")`` and ``("next", "trajectory_energy")`` ``[n, 1]``
+    of flat whole episodes told apart by ``("collector", "traj_ids")``."""
+    return TrajectoryEnergy(**OmegaConf.to_container(env_cfg.energy))
 
 
 def make_env(env_cfg: DictConfig) -> TransformedEnv:

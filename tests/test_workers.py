@@ -125,14 +125,49 @@ def test_workers_episodes_stay_apart_and_use_the_current_weights(backend, reques
                 collector, batches, seed=k, episodes=4, role="test", env_id=cfg.env.id
             )
             assert torch.allclose(actor(batch.clone())["action"], batch["action"], atol=1e-6)
-            # Ray actors number their episodes each from 0, so ids come from the run's counter
-            batch = workers.number_episodes(batch, first_id=4 * k)
+            # Ray actors number their episodes each from 0, so ids come from the run's counter;
+            # then the energy of each episode, as the recipe stores them
+            batch = utils.make_energy(cfg.env)(workers.number_episodes(batch, first_id=4 * k))
             recipe_layout.extend(batch)
             interleaved.extend(steps_by_worker(batch))
         check_trajectories_stay_apart(recipe_layout, episodes=8)
         check_trajectories_stay_apart(interleaved, episodes=8)
     finally:
         collector.shutdown()
+
+
+def test_the_recipe_adds_the_energy_the_streaming_env_transform_computes():
+    """The recipe's envs carry no energy transform; ``utils.make_energy`` on a cycle's numbered
+    episodes gives, step by step, what ``make_goal_env``'s streaming transform gives on the same
+    episodes (same seeds, same actions)."""
+    from torchrl_ebp import make_goal_env
+
+    cfg = compose("env=fetch_reach", "collector.num_workers=1")  # goal: the moving gripper
+    collector, _ = collector_for(cfg, deterministic=False)
+    try:
+        batch = workers.collect(
+            collector, iter(collector), seed=11, episodes=2, role="training", env_id=cfg.env.id
+        )
+    finally:
+        collector.shutdown()
+    assert ("next", "trajectory_energy") not in batch.keys(True)
+    batch = utils.make_energy(cfg.env)(workers.number_episodes(batch, first_id=0))
+    streamed = make_goal_env(cfg.env.id)  # the env transform, preset of the same env
+    streamed.set_seed(11)
+    replay = []
+    for episode in batch.reshape(2, T).unbind(0):
+        td = streamed.reset()
+        assert torch.equal(td["observation"], episode[0]["observation"])
+        for action in episode["action"]:
+            td = streamed.step(td.set("action", action))
+            replay.append(td["next"].select("transition_energy", "trajectory_energy"))
+            td = streamed.step_mdp(td)
+    streamed.close()
+    replay = torch.stack(replay)
+    for key in ("transition_energy", "trajectory_energy"):
+        torch.testing.assert_close(batch["next", key], replay[key], rtol=1e-5, atol=1e-6)
+    ends = batch["next", "trajectory_energy"].reshape(2, T)[:, -1]
+    assert bool((ends > 0).all())  # the gripper moves: energy in each episode
 
 
 def test_updates_per_cycle_scales_with_workers_or_follows_utd_ratio():

@@ -1,0 +1,232 @@
+"""DDPG + HER on plain tensors (no TorchRL): the floor ``training_overhead.py`` measures the
+recipe against. CleanRL-style, every hyperparameter is the recipe's (SPEC §4):
+
+- a cycle: ``episodes`` episodes with exploration (Gaussian ``noise_eps·max_u``, clipped, then a
+  uniform random action with probability ``random_eps``), stored as whole episodes; the obs and
+  goal normalisers updated from ``E·T`` relabeled transitions of them; ``batches`` updates of
+  ``batch_size``; one polyak update of the targets;
+- HER ``future`` with ratio 0.8: a uniform episode and step ``t``, the goal replaced with
+  probability 0.8 by the achieved goal of a uniform step in ``(t, T]``; the reward recomputed
+  from ``("next", "achieved_goal")`` as Fetch's ``-(|ag' - g| > 0.05)``;
+- actor ``max_u·tanh(MLP([ô, ĝ]))``, critic ``MLP([ô, ĝ, u/max_u])`` (3×256 ReLU, Glorot
+  weights), the target clipped to ``[-1/(1-γ), 0]``, the actor loss
+  ``-Q + action_l2·mean((π/max_u)²)``, Adam, polyak 0.95.
+
+The envs are gymnasium's; ``num_envs > 1`` steps the episodes of a cycle together in one
+``SyncVectorEnv`` (one policy call a step), as the recipe's batched collection does.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from pathlib import Path
+
+import gymnasium
+import gymnasium_robotics
+import numpy as np
+import torch
+from torch import nn
+
+gymnasium.register_envs(gymnasium_robotics)
+
+
+def mlp(inputs: int, outputs: int, hidden=(256, 256, 256)) -> nn.Sequential:
+    layers, width = [], inputs
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.ReLU()]
+        width = h
+    layers.append(nn.Linear(width, outputs))
+    for layer in layers:
+        if isinstance(layer, nn.Linear):
+            nn.init.xavier_uniform_(layer.weight)
+            nn.init.zeros_(layer.bias)
+    return nn.Sequential(*layers)
+
+
+class Normalizer:
+    """Running mean/std (float64 sums), ``clip((clip(x, ±clip_obs) - mean) / std, ±5)``."""
+
+    def __init__(self, size: int, eps=0.01, clip_range=5.0, clip_obs=200.0):
+        self.sum, self.sumsq, self.count = torch.zeros(size, dtype=torch.float64), torch.zeros(
+            size, dtype=torch.float64), 0
+        self.mean, self.std = torch.zeros(size), torch.ones(size)
+        self.eps, self.clip_range, self.clip_obs = eps, clip_range, clip_obs
+
+    def update(self, x: torch.Tensor) -> None:
+        x = x.clamp(-self.clip_obs, self.clip_obs).double()
+        self.sum += x.sum(0)
+        self.sumsq += x.pow(2).sum(0)
+        self.count += x.shape[0]
+        mean = self.sum / self.count
+        self.mean = mean.float()
+        self.std = (self.sumsq / self.count - mean.pow(2)).clamp_min(self.eps**2).sqrt().float()
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.clamp(-self.clip_obs, self.clip_obs)
+        return ((x - self.mean) / self.std).clamp(-self.clip_range, self.clip_range)
+
+
+class BareDDPGHER:
+    """One learner and its envs; :meth:`cycle`, :meth:`test` and :meth:`checkpoint` are
+    timed by the caller (``self.times`` gets collect/sample/update seconds per cycle)."""
+
+    def __init__(self, env_id: str, *, seed: int, episodes: int, batches: int, batch_size: int,
+                 buffer_size: int, gamma: float, horizon: int, num_envs: int = 1,
+                 eval_episodes: int = 10, noise_eps=0.2, random_eps=0.3, her_ratio=0.8,
+                 lr=1e-3, polyak=0.95, action_l2=1.0, threshold=0.05):
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.num_envs = num_envs
+        self.envs = gymnasium.vector.SyncVectorEnv([lambda: gymnasium.make(env_id)] * num_envs)
+        self.eval_envs = gymnasium.vector.SyncVectorEnv(
+            [lambda: gymnasium.make(env_id)] * (eval_episodes if num_envs > 1 else 1))
+        space = self.envs.single_observation_space
+        self.O, self.G = space["observation"].shape[0], space["desired_goal"].shape[0]
+        self.A = self.envs.single_action_space.shape[0]
+        self.max_u = float(self.envs.single_action_space.high.max())
+        self.T, self.episodes, self.batches, self.B = horizon, episodes, batches, batch_size
+        self.eval_episodes, self.seed, self.resets = eval_episodes, seed, 0
+        self.gamma, self.noise_eps, self.random_eps = gamma, noise_eps, random_eps
+        self.her_ratio, self.polyak, self.action_l2, self.threshold = (
+            her_ratio, polyak, action_l2, threshold)
+        self.size = buffer_size // horizon  # whole episodes
+        self.obs = torch.zeros(self.size, horizon + 1, self.O)
+        self.ag = torch.zeros(self.size, horizon + 1, self.G)
+        self.g = torch.zeros(self.size, horizon, self.G)
+        self.u = torch.zeros(self.size, horizon, self.A)
+        self.stored = 0  # episodes written so far (ring buffer of episodes)
+        self.o_norm, self.g_norm = Normalizer(self.O), Normalizer(self.G)
+        self.actor, self.critic = mlp(self.O + self.G, self.A), mlp(self.O + self.G + self.A, 1)
+        self.actor_t, self.critic_t = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
+        # fused: as the recipe's optimizer (torch's fastest Adam on CPU)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
+        self.times: dict[str, list[float]] = {"collect": [], "sample": [], "update": []}
+
+    # ---- acting ------------------------------------------------------------------------------
+    def pi(self, actor, o, g) -> torch.Tensor:
+        return self.max_u * torch.tanh(actor(torch.cat([self.o_norm(o), self.g_norm(g)], -1)))
+
+    def q(self, critic, o, g, u) -> torch.Tensor:
+        return critic(torch.cat([self.o_norm(o), self.g_norm(g), u / self.max_u], -1))
+
+    @torch.no_grad()
+    def act(self, o, g, explore: bool) -> np.ndarray:
+        u = self.pi(self.actor, o, g)
+        if explore:
+            u = (u + self.noise_eps * self.max_u * torch.randn_like(u)).clamp(-self.max_u,
+                                                                              self.max_u)
+            random = torch.rand(u.shape[0], 1) < self.random_eps
+            u = torch.where(random, torch.empty_like(u).uniform_(-self.max_u, self.max_u), u)
+        return u.numpy()
+
+    def rollout(self, envs, n_episodes: int, explore: bool):
+        """``n_episodes`` whole episodes: obs/ag ``[n, T+1, ·]``, g ``[n, T, G]``, u, success."""
+        out = {"obs": [], "ag": [], "g": [], "u": [], "success": []}
+        for _ in range(n_episodes // envs.num_envs):
+            self.resets += 1
+            ob, _ = envs.reset(seed=self.seed * 10**6 + self.resets * envs.num_envs)
+            obs, ag, g, u = [ob["observation"]], [ob["achieved_goal"]], [], []
+            for _ in range(self.T):
+                g.append(ob["desired_goal"])
+                action = self.act(torch.from_numpy(ob["observation"]).float(),
+                                  torch.from_numpy(ob["desired_goal"]).float(), explore)
+                ob, _, _, _, info = envs.step(action)
+                obs.append(ob["observation"])
+                ag.append(ob["achieved_goal"])
+                u.append(action)
+            for key, seq in (("obs", obs), ("ag", ag), ("g", g), ("u", u)):
+                out[key].append(torch.from_numpy(np.stack(seq, 1)).float())
+            out["success"].append(torch.as_tensor(info["is_success"], dtype=torch.float32))
+        return {k: torch.cat(v) for k, v in out.items()}
+
+    # ---- storing and sampling ----------------------------------------------------------------
+    def store(self, ep) -> None:
+        n = ep["obs"].shape[0]
+        rows = torch.arange(self.stored, self.stored + n) % self.size
+        for key in ("obs", "ag", "g", "u"):
+            getattr(self, key)[rows] = ep[key]
+        self.stored += n
+        # normalisers: E·T transitions of the new episodes, relabeled as the training batches
+        batch = self.relabel(ep["obs"], ep["ag"], ep["g"], ep["u"], n * self.T)
+        self.o_norm.update(batch["o"])
+        self.g_norm.update(batch["g"])
+
+    def relabel(self, obs, ag, g, u, batch_size: int) -> dict:
+        n = obs.shape[0]
+        ep = torch.randint(n, (batch_size,))
+        t = torch.randint(self.T, (batch_size,))
+        her = torch.rand(batch_size) < self.her_ratio
+        future = t + 1 + (torch.rand(batch_size) * (self.T - t)).long()
+        goal = torch.where(her.unsqueeze(-1), ag[ep, future], g[ep, t])
+        ag_next = ag[ep, t + 1]
+        reward = -((ag_next - goal).norm(dim=-1, keepdim=True) > self.threshold).float()
+        return {"o": obs[ep, t], "o2": obs[ep, t + 1], "g": goal, "u": u[ep, t], "r": reward}
+
+    def sample(self) -> dict:
+        n = min(self.stored, self.size)
+        return self.relabel(self.obs[:n], self.ag[:n], self.g[:n], self.u[:n], self.B)
+
+    # ---- learning ----------------------------------------------------------------------------
+    def update(self, b: dict) -> None:
+        """Both losses on the current nets, one backward, one Adam step each (as the recipe:
+        the actor loss reads the critic with its parameters detached)."""
+        with torch.no_grad():
+            q_next = self.q(self.critic_t, b["o2"], b["g"], self.pi(self.actor_t, b["o2"], b["g"]))
+            y = (b["r"] + self.gamma * q_next).clamp(-1.0 / (1.0 - self.gamma), 0.0)
+        critic_loss = (self.q(self.critic, b["o"], b["g"], b["u"]) - y).pow(2).mean()
+        pi = self.pi(self.actor, b["o"], b["g"])
+        self.critic.requires_grad_(False)
+        actor_loss = (-self.q(self.critic, b["o"], b["g"], pi).mean()
+                      + self.action_l2 * (pi / self.max_u).pow(2).mean())
+        self.critic.requires_grad_(True)
+        self.actor_opt.zero_grad()
+        self.critic_opt.zero_grad()
+        (critic_loss + actor_loss).backward()
+        self.critic_opt.step()
+        self.actor_opt.step()
+
+    @torch.no_grad()
+    def polyak_update(self) -> None:
+        for net, target in ((self.actor, self.actor_t), (self.critic, self.critic_t)):
+            for p, tp in zip(net.parameters(), target.parameters(), strict=True):
+                tp.mul_(self.polyak).add_(p, alpha=1.0 - self.polyak)
+
+    def cycle(self) -> None:
+        t0 = time.perf_counter()
+        self.store(self.rollout(self.envs, self.episodes, explore=True))
+        t1 = time.perf_counter()
+        sample = update = 0.0
+        for _ in range(self.batches):
+            s0 = time.perf_counter()
+            batch = self.sample()
+            s1 = time.perf_counter()
+            self.update(batch)
+            sample, update = sample + s1 - s0, update + time.perf_counter() - s1
+        s0 = time.perf_counter()
+        self.polyak_update()
+        update += time.perf_counter() - s0
+        for phase, seconds in (("collect", t1 - t0), ("sample", sample), ("update", update)):
+            self.times[phase].append(seconds)
+
+    def test(self) -> float:
+        ep = self.rollout(self.eval_envs, self.eval_episodes, explore=False)
+        return float(ep["success"].mean())
+
+    def checkpoint(self, path: Path) -> None:
+        """Nets, optimisers, normalisers and the stored episodes, atomically."""
+        n = min(self.stored, self.size)
+        state = dict(
+            actor=self.actor.state_dict(), critic=self.critic.state_dict(),
+            actor_t=self.actor_t.state_dict(), critic_t=self.critic_t.state_dict(),
+            actor_opt=self.actor_opt.state_dict(), critic_opt=self.critic_opt.state_dict(),
+            norm=[vars(self.o_norm), vars(self.g_norm)], stored=self.stored,
+            buffer={k: getattr(self, k)[:n] for k in ("obs", "ag", "g", "u")},
+        )
+        torch.save(state, path.with_suffix(".tmp"))
+        path.with_suffix(".tmp").replace(path)
+
+    def close(self) -> None:
+        self.envs.close()
+        self.eval_envs.close()
