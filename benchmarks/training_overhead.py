@@ -58,7 +58,6 @@ import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before t
 import workers  # noqa: E402  (recipes/workers.py)
 from bare_ddpg_her import BareDDPGHER  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
-from hydra.utils import instantiate  # noqa: E402
 from machine import machine_info  # noqa: E402
 
 ARMS = ("uniform", "ebp", "per")
@@ -97,7 +96,7 @@ class RecipeArm:
         self.cfg = cfg = recipe_config(sampler, sched, seed)
         self.device = torch.device("cpu")
         recipe.seed_everything(cfg.seed)
-        reward_fn = instantiate(cfg.env.reward)
+        reward_fn = recipe.make_reward_fn(cfg.env)
         env = recipe.make_env(cfg.env)
         self.actor, critic, exploration, self.normalizers = recipe.make_agent(
             cfg, env, self.device)

@@ -20,7 +20,6 @@ import time
 import hydra
 import torch
 import tqdm
-from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from utils import (
     GracefulInterrupt,
@@ -34,6 +33,7 @@ from utils import (
     make_loss,
     make_optimizers,
     make_replay_buffer,
+    make_reward_fn,
     max_action,
     per_beta,
     prepare_run_dir,
@@ -68,7 +68,7 @@ def main(cfg: DictConfig) -> None:
     seed_everything(cfg.seed)
 
     # ---- env (checked against its preset), agent, loss, optimisers, replay buffer
-    reward_fn = instantiate(cfg.env.reward)
+    reward_fn = make_reward_fn(cfg.env)
     env = make_env(cfg.env)
     check_env(env, cfg.env, reward_fn)
     actor, critic, exploration_policy, normalizers = make_agent(cfg, env, device)

@@ -439,6 +439,31 @@ def test_every_preset_composes_and_matches_the_energy_preset(utils):
         assert cfg.env.gamma == pytest.approx(1 - 1 / cfg.env.horizon)
 
 
+def test_every_preset_reward_is_a_plain_partial_with_its_thresholds(utils):
+    """``make_reward_fn``: a plain ``functools.partial`` (no per-call Hydra policy check) of the
+    preset's function and keywords, scoring like the config's own Hydra partial."""
+    import functools
+
+    from hydra.utils import instantiate
+
+    ag = torch.tensor([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]] * 3)
+    g = ag.clone()
+    g[1, 0], g[2, 0] = 0.03, 0.3  # 3 cm and 30 cm away: inside/outside Fetch's 5 cm
+    for name in utils.presets("env"):
+        cfg = compose(f"env={name}")
+        fn = utils.make_reward_fn(cfg.env)
+        hydra_fn = instantiate(cfg.env.reward)
+        if isinstance(hydra_fn, functools.partial):  # Fetch: _partial_: true
+            assert type(fn) is functools.partial and fn.func is hydra_fn.func
+            assert fn.keywords == hydra_fn.keywords
+        else:  # Hand: a reward object built from the config
+            assert type(fn) is type(hydra_fn)
+        dim = cfg.env.goal_dim
+        assert torch.equal(fn(ag[:, :dim], g[:, :dim]), hydra_fn(ag[:, :dim], g[:, :dim]))
+    fetch = utils.make_reward_fn(compose("env=fetch_push").env)
+    assert fetch(ag[:, :3], g[:, :3]).tolist() == [0.0, 0.0, -1.0]
+
+
 def test_running_normalizer_matches_the_baselines_normalizer():
     from torchrl_ebp.normalizers import RunningNormalizer
 
