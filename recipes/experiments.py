@@ -5,12 +5,13 @@
         --epochs fetch_push=30 fetch_pick_and_place=50 hand_egg=10   # epochs per env
     python recipes/experiments.py --export        # only copy the logs of every run to results/
 
-Each job is ``ddpg_her_ebp.py env=<env> sampler=<arm> seed=<k> epochs=<n>`` with its
-checkpoints in ``runs/<env>/<arm>/seed<k>`` (not committed). At most ``--parallel`` jobs run at
-once (2 on a 2-core machine, each with one torch thread). Running this again resumes every
-unfinished job from its checkpoint (``resume=``), skips finished ones and restarts a job that
-died before its first checkpoint, so nothing is lost when a session ends mid-run. Ctrl-C (or
-SIGTERM) forwards Ctrl-C to the jobs, which checkpoint and stop.
+Each job is ``ddpg_her_ebp.py env=<env> sampler=<arm> seed=<k> epochs=<n>`` with its checkpoints
+in ``runs/<env>/<arm>/seed<k>`` (not committed). At most ``--parallel`` jobs run at once (2 on a
+2-core machine), each with cores // parallel torch threads (`threads=`, unless an override sets
+it). Running this again resumes every unfinished job from its checkpoint (``resume=``), skips
+finished ones and restarts a job that died before its first checkpoint, so nothing is lost when
+a session ends mid-run. Ctrl-C (or SIGTERM) forwards Ctrl-C to the jobs, which checkpoint and
+stop.
 
 After every job, and with ``--export``, the committed part of each run goes to
 ``results/<env>/<arm>/seed<k>/``: the CSV logs (``scalars/``), ``config.yaml`` and
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -251,8 +253,11 @@ def main() -> None:
             print(f"exported: {env}/{arm}/seed{seed}")
         return
     epochs = epochs_per_env(args.env, args.epochs)
+    overrides = list(args.overrides)
+    if not any(o.startswith("threads=") for o in overrides):  # the cores shared by the jobs
+        overrides.append(f"threads={max(1, len(os.sched_getaffinity(0)) // args.parallel)}")
     jobs = [
-        Job(env, arm, seed, epochs[env], args.overrides, args.runs.absolute(), args.results)
+        Job(env, arm, seed, epochs[env], overrides, args.runs.absolute(), args.results)
         for env in args.env
         for seed in args.seeds
         for arm in args.arms
