@@ -521,6 +521,28 @@ def test_per_tensordict_priority_update(make_frames, reward_fn):
     assert "priority_weight" in rb.sample().keys()
 
 
+def test_per_refuses_a_tree_smaller_than_its_storage(make_frames, reward_fn):
+    """max_capacity 10 under a 100-slot storage: refused at the first write, naming the fix,
+    instead of sum-tree writes past slot 9 (a crash or heap corruption in TorchRL's C++ tree)."""
+    rb = _rb(HERPrioritizedSampler(reward_fn, max_capacity=10), 100)
+    with pytest.raises(ValueError, match=r"max_capacity=10\).*100 slots.*max_capacity=100"):
+        rb.extend(make_frames([[5, 5, 5]]))
+
+
+@pytest.mark.parametrize("bad", [float("inf"), float("nan"), -1.0])
+def test_per_refuses_priorities_that_are_not_finite_and_nonnegative(make_frames, reward_fn, bad):
+    rb = _rb(HERPrioritizedSampler(reward_fn, max_capacity=100), 100, batch_size=32)
+    rb.extend(make_frames([[5, 5, 5, 5]]))
+    before = torch.bincount(rb.sample(4000)["index"], minlength=20)
+    with pytest.raises(ValueError, match="1 of 3 priorities are inf, NaN or negative"):
+        rb.update_priority(torch.tensor([0, 1, 2]), torch.tensor([2.0, bad, 3.0]))
+    # nothing was applied: still uniform over the 20 steps, and sampling goes on
+    after = torch.bincount(rb.sample(4000)["index"], minlength=20)
+    assert (after > 0).all() and (before > 0).all()
+    stat, critical = _chi2(after, torch.ones(20))
+    assert stat < critical
+
+
 # ---- errors ------------------------------------------------------------------------------------
 def test_errors(make_frames, reward_fn):
     with pytest.raises(ValueError, match="her_ratio"):

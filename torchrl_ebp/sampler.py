@@ -742,6 +742,12 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
     def mark_update(self, index, *, storage: Storage | None = None) -> None:
         if storage is not None:
             self._maybe_init_from_storage(storage)
+            if storage.max_size > self._max_capacity:  # the C++ trees do not check their bounds
+                raise ValueError(
+                    f"HERPrioritizedSampler(max_capacity={self._max_capacity}) is smaller than "
+                    f"its storage ({storage.max_size} slots): the sum tree would be written past "
+                    f"its end. Pass max_capacity={storage.max_size}, the storage's size."
+                )
         super().mark_update(index, storage=storage)
 
     def _apply(self, result: WriteResult) -> None:
@@ -764,8 +770,15 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
             return
         self._flush()
         index = torch.as_tensor(index, dtype=torch.long).reshape(-1)
-        keep = self._index.is_sampleable_slot(index.to(self._index.device)).to(index.device)
         priority = torch.as_tensor(priority)
+        bad = ~torch.isfinite(priority) | (priority < 0)
+        if bool(bad.any()):
+            raise ValueError(
+                f"update_priority: {int(bad.sum())} of {priority.numel()} priorities are inf, NaN "
+                "or negative (e.g. the |TD error| of a diverged critic); priorities must be "
+                "finite and >= 0."
+            )
+        keep = self._index.is_sampleable_slot(index.to(self._index.device)).to(index.device)
         if priority.numel() > 1:
             priority = priority.reshape(-1)[keep.to(priority.device)]
         if keep.any():
