@@ -12,7 +12,6 @@ import dataclasses
 import functools
 import os
 import random
-import shutil
 import signal
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -625,6 +624,12 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
         what = "does not exist" if not run_dir.exists() else f"has no {CHECKPOINT}"
         raise FileNotFoundError(f"resume={run_dir} {what}: pass the run_dir of an earlier run.")
     checkpoint = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
+    if "buffer_dir" in checkpoint or "optimizers" in checkpoint:
+        raise ValueError(
+            f"resume={run_dir}: this checkpoint was written by the recipe before 2026-12-15 (a "
+            "whole-buffer dump and two optimizers), which this version does not read. Resume it "
+            "with that version (git worktree add ../recipe-old 5811a5f) or start a new run."
+        )
     done = checkpoint["progress"]["epoch"]
     if done >= cfg.epochs:
         raise ValueError(
@@ -683,8 +688,6 @@ def save_checkpoint(
     torch.save(state, run_dir / f"{CHECKPOINT}.tmp")
     os.replace(run_dir / f"{CHECKPOINT}.tmp", run_dir / CHECKPOINT)
     remove_unlisted(run_dir, progress.buffer)
-    for old in run_dir.glob("buffer-*"):  # whole-buffer dumps of checkpoints before 2026-12-15
-        shutil.rmtree(old)
 
 
 def load_checkpoint(run_dir: Path, checkpoint: dict, loss, optimizer, rb) -> Progress:

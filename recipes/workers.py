@@ -177,6 +177,7 @@ def connect_ray(cfg: DictConfig) -> None:
         import ray
     except ModuleNotFoundError as err:
         raise RuntimeError(f"{RAY_HINT}; it is not installed.") from err
+    _check_ray_constants()
     address, timeout = cfg.ray.address, float(cfg.ray.connect_timeout_s)
     need = cfg.collector.num_workers * cfg.ray.cpus_per_worker
     init = dict(include_dashboard=False, log_to_driver=False, logging_level="warning")
@@ -216,6 +217,7 @@ def start_local_ray(**init) -> None:
     advertise 127.0.0.1 only."""
     import ray
 
+    _check_ray_constants()
     with _ray_on_loopback():
         ray.init(_node_ip_address=LOOPBACK, **init)
 
@@ -234,6 +236,17 @@ def _ray_on_loopback(active: bool = True):
     if not active:
         yield
         return
+    from ray._private import ray_constants
+
+    previous, ray_constants.ENABLE_RAY_CLUSTER = ray_constants.ENABLE_RAY_CLUSTER, False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = previous
+
+
+def _check_ray_constants() -> None:
+    """The one private Ray name this module touches (:func:`_ray_on_loopback`) must exist."""
     import ray
     from ray._private import ray_constants
 
@@ -242,11 +255,6 @@ def _ray_on_loopback(active: bool = True):
             f"ray {ray.__version__} has no ray._private.ray_constants.ENABLE_RAY_CLUSTER: "
             "recipes/workers.py cannot keep Ray on loopback; update _ray_on_loopback."
         )
-    previous, ray_constants.ENABLE_RAY_CLUSTER = ray_constants.ENABLE_RAY_CLUSTER, False
-    try:
-        yield
-    finally:
-        ray_constants.ENABLE_RAY_CLUSTER = previous
 
 
 def _is_loopback(host: str) -> bool:

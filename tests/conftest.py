@@ -1,5 +1,12 @@
 """Shared fixtures: synthetic goal-env frames whose goals encode where they come from, and a
-guard that fails any test whose process connects a socket beyond loopback."""
+guard that fails any test whose process connects a socket beyond loopback.
+
+The guard covers Python's ``socket.socket.connect``/``connect_ex`` in the pytest process
+(``create_connection``, asyncio, requests): not subprocesses (recipe runs, collector workers),
+not Ray's C++ GCS/raylet clients, not ``sendto`` on unconnected UDP sockets, and not the
+resolver (``create_connection`` resolves a host name before it connects). Those are kept on
+loopback by what they are given: 127.0.0.1 addresses and ``RAY_USAGE_STATS_ENABLED=0``.
+"""
 
 from __future__ import annotations
 
@@ -91,8 +98,8 @@ FOREIGN_CONNECTIONS: list[str] = []  # every refused destination, checked after 
 
 
 def is_loopback_destination(family: int, address) -> bool:
-    """``True`` for a Unix socket path or a literal loopback IP (or ``localhost``); a host name
-    is refused unresolved (resolving it could itself leave the machine)."""
+    """``True`` for a Unix socket path or a literal loopback IP (or ``localhost``); any other
+    host name is refused at connect time."""
     if family not in (socket.AF_INET, socket.AF_INET6):
         return True
     host = address[0]

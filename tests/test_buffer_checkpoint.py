@@ -42,16 +42,21 @@ def fill(rb, make_frames, counts):
     return written
 
 
-def assert_same_buffer(a, b):
-    assert len(a) == len(b)
-    n = len(a)
-    rows = torch.arange(n)
-    assert (a.storage.get(rows) == b.storage.get(rows)).all()
-    torch.manual_seed(7)
-    first = a.sample()
-    torch.manual_seed(7)
-    second = b.sample()
-    assert (first == second).all()
+def assert_same_buffer(a, b, make_frames=None, next_id=None):
+    """Equal storage and equal next batch; with ``make_frames``, also after both take the same
+    next episodes (the writer's cursor and the sampler's records were restored too)."""
+    for step in range(1 if make_frames is None else 2):
+        if step:
+            for rb in (a, b):
+                rb.extend(episodes(make_frames, next_id, 1))
+        assert len(a) == len(b)
+        rows = torch.arange(len(a))
+        assert (a.storage.get(rows) == b.storage.get(rows)).all()
+        torch.manual_seed(7)
+        first = a.sample()
+        torch.manual_seed(7)
+        second = b.sample()
+        assert (first == second).all()
 
 
 @pytest.mark.parametrize("sampler", ["ebp", "per"])
@@ -81,9 +86,11 @@ def test_ring_wraps_keep_the_live_chunks_and_rebuild_the_same_buffer(tmp_path, m
             episode += 2
         manifest = bc.save_buffer(rb, tmp_path, episode * T, manifest)
         spans.append([(c["first"], c["stop"]) for c in manifest["chunks"]])
-        fresh = buffer(12)
+        fresh, twin = buffer(12), buffer(12)
         bc.load_buffer(fresh, tmp_path, manifest)
+        bc.load_buffer(twin, tmp_path, manifest)
         assert_same_buffer(rb, fresh)
+        assert_same_buffer(twin, fresh, make_frames, next_id=100)  # both write on from here
     assert spans == [[(0, 10)], [(18, 30)], [(18, 30), (30, 40)]]
     bc.remove_unlisted(tmp_path, manifest)
     files = sorted(p.name for p in (tmp_path / "buffer").iterdir())
@@ -111,6 +118,25 @@ def test_a_save_killed_before_its_checkpoint_leaves_the_previous_one_whole(
     bc.load_buffer(resumed, tmp_path, kept)
     assert_same_buffer(kept_copy, resumed)
     assert len(resumed) == 10
+
+
+def test_a_save_with_no_new_rows_and_a_save_after_a_resume(tmp_path, make_frames):
+    """The end-of-epoch save and an interrupt save at the same point write no chunk twice; a
+    buffer loaded from a manifest saves on from it (only its new rows)."""
+    rb = buffer(100)
+    first = bc.save_buffer(rb, tmp_path, fill(rb, make_frames, [2])[-1], None)
+    again = bc.save_buffer(rb, tmp_path, 10, first)
+    assert again["chunks"] == first["chunks"] and again["state"] != first["state"]
+    bc.remove_unlisted(tmp_path, again)
+    resumed = buffer(100)
+    bc.load_buffer(resumed, tmp_path, again)
+    resumed.extend(episodes(make_frames, 2, 1))
+    later = bc.save_buffer(resumed, tmp_path, 15, again)
+    assert [(c["first"], c["stop"]) for c in later["chunks"]] == [(0, 10), (10, 15)]
+    rb.extend(episodes(make_frames, 2, 1))
+    reloaded = buffer(100)
+    bc.load_buffer(reloaded, tmp_path, later)
+    assert_same_buffer(rb, reloaded)
 
 
 def test_a_stock_storage_round_trips_too(tmp_path, make_frames):

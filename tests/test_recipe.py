@@ -153,6 +153,19 @@ def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler,
     assert scalar(stopped, "progress/env_steps")[-1][0] == 6 * steps_per_cycle
 
 
+def test_resume_refuses_a_checkpoint_of_the_whole_buffer_format(tmp_path, utils):
+    """A checkpoint written before the incremental buffer (``buffer_dir``, two optimizers) is
+    refused before any work, naming the version that reads it."""
+    run_dir = tmp_path / "old"
+    run_dir.mkdir()
+    torch.save(
+        {"buffer_dir": "buffer-0000050", "optimizers": [{}, {}], "progress": {"epoch": 1}},
+        run_dir / "checkpoint.pt",
+    )
+    with pytest.raises(ValueError, match=r"before 2026-12-15.*5811a5f"):
+        utils.prepare_run_dir(compose(f"resume={run_dir}", "epochs=2"))
+
+
 def test_resume_refuses_bad_paths_and_configs(tmp_path):
     run_dir = tmp_path / "run"
     assert run("env=fetch_reach", "epochs=1", *TINY, f"run_dir={run_dir}").returncode == 0
