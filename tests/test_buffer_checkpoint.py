@@ -71,7 +71,7 @@ def test_each_save_writes_only_the_new_rows_and_loads_back(tmp_path, make_frames
     assert ids.tolist() == [2] * 5 + [3] * 5 + [4] * 5  # episodes 2-4 only, in order
     fresh = buffer(100, sampler)
     bc.load_buffer(fresh, tmp_path, manifest)
-    assert_same_buffer(rb, fresh)
+    assert_same_buffer(rb, fresh, make_frames, next_id=5)  # the writer's cursor came back too
 
 
 def test_ring_wraps_keep_the_live_chunks_and_rebuild_the_same_buffer(tmp_path, make_frames):
@@ -86,11 +86,11 @@ def test_ring_wraps_keep_the_live_chunks_and_rebuild_the_same_buffer(tmp_path, m
             episode += 2
         manifest = bc.save_buffer(rb, tmp_path, episode * T, manifest)
         spans.append([(c["first"], c["stop"]) for c in manifest["chunks"]])
-        fresh, twin = buffer(12), buffer(12)
-        bc.load_buffer(fresh, tmp_path, manifest)
-        bc.load_buffer(twin, tmp_path, manifest)
+        fresh, twin, other = buffer(12), buffer(12), buffer(12)
+        for loaded in (fresh, twin, other):
+            bc.load_buffer(loaded, tmp_path, manifest)
         assert_same_buffer(rb, fresh)
-        assert_same_buffer(twin, fresh, make_frames, next_id=100)  # both write on from here
+        assert_same_buffer(twin, other, make_frames, next_id=100)  # both write on from here
     assert spans == [[(0, 10)], [(18, 30)], [(18, 30), (30, 40)]]
     bc.remove_unlisted(tmp_path, manifest)
     files = sorted(p.name for p in (tmp_path / "buffer").iterdir())
