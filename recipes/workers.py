@@ -177,7 +177,6 @@ def connect_ray(cfg: DictConfig) -> None:
         import ray
     except ModuleNotFoundError as err:
         raise RuntimeError(f"{RAY_HINT}; it is not installed.") from err
-    _check_ray_constants()
     address, timeout = cfg.ray.address, float(cfg.ray.connect_timeout_s)
     need = cfg.collector.num_workers * cfg.ray.cpus_per_worker
     init = dict(include_dashboard=False, log_to_driver=False, logging_level="warning")
@@ -200,6 +199,8 @@ def connect_ray(cfg: DictConfig) -> None:
                 "on that node, or fix the address."
             ) from err
     loopback = address != "auto" and _is_loopback(host)
+    if loopback:  # checked outside the try below, which would word it as a connection error
+        _check_ray_constants()
     try:
         with _deadline(timeout, f"no answer within {timeout:g} s"), _ray_on_loopback(loopback):
             ray.init(address=address, **init)
