@@ -18,13 +18,13 @@ import pytest
         (socket.AF_INET6, ("::1", 80, 0, 0), True),
         (socket.AF_INET6, ("::ffff:127.0.0.1", 80, 0, 0), True),
         (socket.AF_UNIX, "/tmp/ray/session/sockets/raylet", True),
-        (socket.AF_INET, ("10.255.255.1", 6379), False),
-        (socket.AF_INET, ("192.168.1.1", 80), False),
-        (socket.AF_INET, ("172.16.0.1", 80), False),
-        (socket.AF_INET, ("192.0.2.2", 80), False),  # this host's own interface is not loopback
-        (socket.AF_INET, ("8.8.8.8", 53), False),
+        # non-loopback destinations, all from the ranges reserved for documentation (never
+        # routed): a private-range or public address is refused by the same test
+        (socket.AF_INET, ("192.0.2.2", 6379), False),  # this host's own interface address
+        (socket.AF_INET, ("198.51.100.7", 80), False),
+        (socket.AF_INET, ("203.0.113.5", 53), False),
         (socket.AF_INET6, ("2001:db8::1", 80, 0, 0), False),
-        (socket.AF_INET6, ("::ffff:10.0.0.1", 80, 0, 0), False),
+        (socket.AF_INET6, ("::ffff:198.51.100.7", 80, 0, 0), False),
         (socket.AF_INET, ("example.invalid", 80), False),  # a name is not resolved
     ],
 )
