@@ -53,6 +53,7 @@ sys.path.insert(0, str(RECIPES))
 
 
 import numpy as np  # noqa: E402
+import run_logs  # noqa: E402
 import torch  # noqa: E402
 import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before torchrl)
 import workers  # noqa: E402  (recipes/workers.py)
@@ -63,10 +64,30 @@ from machine import machine_info  # noqa: E402
 ARMS = ("uniform", "ebp", "per")
 PHASES = ("collect", "sample", "update")
 EPOCH_PHASES = ("test", "checkpoint")  # once per epoch, after its cycles
-FULL = dict(env="fetch_push", epochs=1, cycles=50, episodes_per_cycle=2, batches=40,
-            batch_size=256, buffer_size=1_000_000, warmup=1, eval_episodes=10, threads="auto")
-QUICK = dict(env="fetch_reach", epochs=1, cycles=1, episodes_per_cycle=1, batches=2,
-             batch_size=32, buffer_size=1000, warmup=0, eval_episodes=1, threads=1)
+FULL = dict(
+    env="fetch_push",
+    epochs=1,
+    cycles=50,
+    episodes_per_cycle=2,
+    batches=40,
+    batch_size=256,
+    buffer_size=1_000_000,
+    warmup=1,
+    eval_episodes=10,
+    threads="auto",
+)
+QUICK = dict(
+    env="fetch_reach",
+    epochs=1,
+    cycles=1,
+    episodes_per_cycle=1,
+    batches=2,
+    batch_size=32,
+    buffer_size=1000,
+    warmup=0,
+    eval_episodes=1,
+    threads=1,
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -77,11 +98,18 @@ QUICK = dict(env="fetch_reach", epochs=1, cycles=1, episodes_per_cycle=1, batche
 def recipe_config(sampler: str, sched: dict, seed: int):
     """The recipe's Hydra config (recipes/config) with the benchmark's schedule as overrides."""
     overrides = [
-        f"env={sched['env']}", f"sampler={sampler}", f"seed={seed}", "device=cpu",
+        f"env={sched['env']}",
+        f"sampler={sampler}",
+        f"seed={seed}",
+        "device=cpu",
         f"threads={sched['threads']}",
-        "collector.num_workers=1", f"epochs={sched['epochs']}", f"cycles={sched['cycles']}",
-        f"episodes_per_cycle={sched['episodes_per_cycle']}", f"batches={sched['batches']}",
-        f"batch_size={sched['batch_size']}", f"buffer_size={sched['buffer_size']}",
+        "collector.num_workers=1",
+        f"epochs={sched['epochs']}",
+        f"cycles={sched['cycles']}",
+        f"episodes_per_cycle={sched['episodes_per_cycle']}",
+        f"batches={sched['batches']}",
+        f"batch_size={sched['batch_size']}",
+        f"buffer_size={sched['buffer_size']}",
         f"eval_episodes={sched['eval_episodes']}",
     ]
     with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
@@ -98,8 +126,7 @@ class RecipeArm:
         recipe.seed_everything(cfg.seed)
         reward_fn = recipe.make_reward_fn(cfg.env)
         env = recipe.make_env(cfg.env)
-        self.actor, critic, exploration, self.normalizers = recipe.make_agent(
-            cfg, env, self.device)
+        self.actor, critic, exploration, self.normalizers = recipe.make_agent(cfg, env, self.device)
         max_u = float(env.action_spec_unbatched.space.high.max())
         env.close()
         self.loss, self.target_updater = recipe.make_loss(cfg, self.actor, critic, max_u)
@@ -107,14 +134,19 @@ class RecipeArm:
         self.rb = recipe.make_replay_buffer(cfg, reward_fn)
         self.energy = recipe.make_energy(cfg.env)
         self.collector = workers.make_collector(
-            cfg, exploration, episodes=cfg.episodes_per_cycle, deterministic=False,
-            device=self.device)
+            cfg,
+            exploration,
+            episodes=cfg.episodes_per_cycle,
+            deterministic=False,
+            device=self.device,
+        )
         self.batches = iter(self.collector)
         self.evaluator = workers.make_collector(
-            cfg, self.actor, episodes=cfg.eval_episodes, deterministic=True, device=self.device)
+            cfg, self.actor, episodes=cfg.eval_episodes, deterministic=True, device=self.device
+        )
         self.test_batches = iter(self.evaluator)
         self.run_dir = Path(tempfile.mkdtemp(prefix=f"training_overhead_{sampler}_"))
-        self.logger = recipe.make_logger(cfg, self.run_dir, None)
+        self.logger = run_logs.make_logger(cfg, self.run_dir, None)
         self.progress = recipe.Progress()
         self.env_steps = self.updates = 0
         self.updates_per_cycle = recipe.updates_per_cycle(cfg)  # as the recipe's loop
@@ -124,8 +156,13 @@ class RecipeArm:
         cfg, rb = self.cfg, self.rb
         t0 = time.perf_counter()
         episodes = workers.collect(
-            self.collector, self.batches, seed=cfg.seed + self.env_steps,
-            episodes=cfg.episodes_per_cycle, role="training", env_id=cfg.env.id)
+            self.collector,
+            self.batches,
+            seed=cfg.seed + self.env_steps,
+            episodes=cfg.episodes_per_cycle,
+            role="training",
+            env_id=cfg.env.id,
+        )
         e0 = time.perf_counter()
         episodes = self.energy(workers.number_episodes(episodes, self.env_steps // cfg.env.horizon))
         energy = time.perf_counter() - e0
@@ -166,12 +203,19 @@ class RecipeArm:
         """The recipe's end of epoch, timed: test episodes, then a checkpoint."""
         cfg = self.cfg
         t0 = time.perf_counter()
-        workers.collect(self.evaluator, self.test_batches, seed=cfg.seed + 10**9 + epoch,
-                        episodes=cfg.eval_episodes, role="test", env_id=cfg.env.id)
+        workers.collect(
+            self.evaluator,
+            self.test_batches,
+            seed=cfg.seed + 10**9 + epoch,
+            episodes=cfg.eval_episodes,
+            role="test",
+            env_id=cfg.env.id,
+        )
         t1 = time.perf_counter()
         self.progress.env_steps = self.env_steps
-        recipe.save_checkpoint(self.run_dir, cfg, self.progress, self.loss, self.optimizer,
-                               self.rb, self.logger)
+        recipe.save_checkpoint(
+            self.run_dir, cfg, self.progress, self.loss, self.optimizer, self.rb, self.logger
+        )
         t2 = time.perf_counter()
         self.times["test"].append(t1 - t0)
         self.times["checkpoint"].append(t2 - t1)
@@ -189,10 +233,17 @@ class BareArm:
     def __init__(self, cfg, seed: int, num_envs: int):
         self.cfg = cfg
         self.learner = BareDDPGHER(
-            cfg.env.id, seed=seed, episodes=cfg.episodes_per_cycle,
-            batches=recipe.updates_per_cycle(cfg), batch_size=cfg.batch_size,
-            buffer_size=cfg.buffer_size, gamma=cfg.env.gamma, horizon=cfg.env.horizon,
-            num_envs=num_envs, eval_episodes=cfg.eval_episodes)
+            cfg.env.id,
+            seed=seed,
+            episodes=cfg.episodes_per_cycle,
+            batches=recipe.updates_per_cycle(cfg),
+            batch_size=cfg.batch_size,
+            buffer_size=cfg.buffer_size,
+            gamma=cfg.env.gamma,
+            horizon=cfg.env.horizon,
+            num_envs=num_envs,
+            eval_episodes=cfg.eval_episodes,
+        )
         self.times = self.learner.times
         self.run_dir = Path(tempfile.mkdtemp(prefix="training_overhead_bare_"))
 
@@ -204,7 +255,8 @@ class BareArm:
             return
         self.times.setdefault("total", []).append(sum(self.times[p][-1] for p in PHASES))
         self.times.setdefault("env_steps", []).append(
-            self.cfg.episodes_per_cycle * self.cfg.env.horizon)
+            self.cfg.episodes_per_cycle * self.cfg.env.horizon
+        )
         self.times.setdefault("updates", []).append(self.learner.batches)
 
     def end_epoch(self, epoch: int) -> None:
@@ -238,7 +290,8 @@ class SB3Arm:
         self.steps_per_cycle = cfg.episodes_per_cycle * cfg.env.horizon
         self.batches = recipe.updates_per_cycle(cfg)
         self.model = DDPG(
-            "MultiInputPolicy", env,
+            "MultiInputPolicy",
+            env,
             learning_rate=cfg.optim.actor_lr,
             buffer_size=cfg.buffer_size,
             learning_starts=0,
@@ -247,8 +300,9 @@ class SB3Arm:
             gamma=cfg.env.gamma,
             train_freq=(cfg.episodes_per_cycle, "episode"),
             gradient_steps=self.batches,
-            action_noise=NormalActionNoise(np.zeros(action_dim),
-                                           cfg.exploration.noise_eps * max_u * np.ones(action_dim)),
+            action_noise=NormalActionNoise(
+                np.zeros(action_dim), cfg.exploration.noise_eps * max_u * np.ones(action_dim)
+            ),
             replay_buffer_class=HerReplayBuffer,
             replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"),
             policy_kwargs=dict(net_arch=list(cfg.network.hidden)),
@@ -268,13 +322,15 @@ class SB3Arm:
                 return fn(*args, **kwargs)
             finally:
                 self._current[phase] = self._current.get(phase, 0.0) + time.perf_counter() - t0
+
         return timed
 
     def cycle(self, timed: bool = True) -> None:
         self._current = {}
         steps, updates = self.model.num_timesteps, self.model._n_updates
-        self.model.learn(total_timesteps=self.steps_per_cycle, reset_num_timesteps=False,
-                         progress_bar=False)
+        self.model.learn(
+            total_timesteps=self.steps_per_cycle, reset_num_timesteps=False, progress_bar=False
+        )
         if timed:
             collect = self._current.get("collect_rollouts", 0.0)
             train = self._current.get("train", 0.0)
@@ -294,8 +350,6 @@ class SB3Arm:
 # --------------------------------------------------------------------------------------------
 # Report
 # --------------------------------------------------------------------------------------------
-
-
 
 
 def _rates(times: dict, work: str) -> dict:
@@ -321,9 +375,9 @@ def arm_record(arm, epochs: int) -> dict:
         **_rates(arm.times, "recipe" if isinstance(arm, RecipeArm) else "sb3"),
     }
     if isinstance(arm, RecipeArm):
-        record["sample_share_of_updates"] = (
-            record["seconds_per_epoch"]["sample"]
-            / (record["seconds_per_epoch"]["sample"] + record["seconds_per_epoch"]["update"]))
+        record["sample_share_of_updates"] = record["seconds_per_epoch"]["sample"] / (
+            record["seconds_per_epoch"]["sample"] + record["seconds_per_epoch"]["update"]
+        )
     return record
 
 
@@ -339,8 +393,14 @@ def epoch_record(arm, epochs: int) -> dict:
 
 def _target(name: str, value: float, op: str, threshold: float, note: str) -> dict:
     ok = value <= threshold if op == "<=" else value >= threshold
-    return {"name": name, "value": value, "op": op, "threshold": threshold,
-            "status": "PASS" if ok else "MISS", "note": note}
+    return {
+        "name": name,
+        "value": value,
+        "op": op,
+        "threshold": threshold,
+        "status": "PASS" if ok else "MISS",
+        "note": note,
+    }
 
 
 def loop_report(arms, sb3, bare, epochs: int) -> dict:
@@ -352,21 +412,49 @@ def loop_report(arms, sb3, bare, epochs: int) -> dict:
     bare_steps = sum(bare.times["env_steps"]) / (floor["total"] * epochs)
     sb3_end_to_end = sum(sb3.times["env_steps"]) / sum(sb3.times["total"])
     targets = [
-        _target("recipe_epoch_vs_bare_pytorch", ebp["total"] / floor["total"], "<=", 1.0,
-                "recipe = ebp arm; bare = bare_ddpg_her.py, same schedule, threads, test and "
-                "checkpoint (the bare arm rewrites its filled buffer)"),
-        _target("ebp_epoch_vs_uniform", ebp["total"] / uniform["total"], "<=", 1.03,
-                "whole epochs, test episodes and checkpoint included"),
-        _target("energy_share_of_collect", ebp["energy_share_of_collect"], "<=", 0.05,
-                "TrajectoryEnergy on the collected episodes (batch mode)"),
-        _target("checkpoint_share_of_epoch", ebp["seconds_per_epoch"]["checkpoint"]
-                / ebp["total"], "<=", 0.02, "buffer_checkpoint: only the new rows"),
-        _target("recipe_end_to_end_env_steps_vs_sb3", ebp_steps / sb3_end_to_end, ">=", 1.5,
-                "env steps per second of whole epochs (SB3: collect + train, no test or "
-                "checkpoint)"),
+        _target(
+            "recipe_epoch_vs_bare_pytorch",
+            ebp["total"] / floor["total"],
+            "<=",
+            1.0,
+            "recipe = ebp arm; bare = bare_ddpg_her.py, same schedule, threads, test and "
+            "checkpoint (the bare arm rewrites its filled buffer)",
+        ),
+        _target(
+            "ebp_epoch_vs_uniform",
+            ebp["total"] / uniform["total"],
+            "<=",
+            1.03,
+            "whole epochs, test episodes and checkpoint included",
+        ),
+        _target(
+            "energy_share_of_collect",
+            ebp["energy_share_of_collect"],
+            "<=",
+            0.05,
+            "TrajectoryEnergy on the collected episodes (batch mode)",
+        ),
+        _target(
+            "checkpoint_share_of_epoch",
+            ebp["seconds_per_epoch"]["checkpoint"] / ebp["total"],
+            "<=",
+            0.02,
+            "buffer_checkpoint: only the new rows",
+        ),
+        _target(
+            "recipe_end_to_end_env_steps_vs_sb3",
+            ebp_steps / sb3_end_to_end,
+            ">=",
+            1.5,
+            "env steps per second of whole epochs (SB3: collect + train, no test or checkpoint)",
+        ),
     ]
-    return {"epochs": rows, "bare_env_steps_per_s_end_to_end": bare_steps,
-            "sb3_collect_env_steps_per_s": sb3_steps, "targets": targets}
+    return {
+        "epochs": rows,
+        "bare_env_steps_per_s_end_to_end": bare_steps,
+        "sb3_collect_env_steps_per_s": sb3_steps,
+        "targets": targets,
+    }
 
 
 def build_report(args, sched, arms, sb3, load_before, wall_s) -> dict:
@@ -375,20 +463,37 @@ def build_report(args, sched, arms, sb3, load_before, wall_s) -> dict:
     for rec in results.values():
         rec["ratio_to_uniform"] = {
             p: rec["seconds_per_epoch"][p] / base["seconds_per_epoch"][p]
-            for p in (*PHASES, "total")}
+            for p in (*PHASES, "total")
+        }
         rec["ratio_to_uniform_median_cycle"] = (
-            rec["median_cycle_s"]["total"] / base["median_cycle_s"]["total"])
+            rec["median_cycle_s"]["total"] / base["median_cycle_s"]["total"]
+        )
     peer = arm_record(sb3, sched["epochs"])
     for rec in results.values():
         rec["vs_sb3"] = {k: rec[k] / peer[k] for k in ("env_steps_per_s", "updates_per_s")}
     ebp = results["ebp"]
     targets = [
-        _target("ebp_epoch_time_vs_uniform", ebp["ratio_to_uniform"]["total"], "<=", 1.05,
-                "paper Table 2: EBP 0.97-1.02x HER"),
-        _target("recipe_env_steps_per_s_vs_sb3", ebp["vs_sb3"]["env_steps_per_s"], ">=", 1.5,
-                "recipe = ebp arm (the recipe's default sampler)"),
-        _target("recipe_updates_per_s_vs_sb3", ebp["vs_sb3"]["updates_per_s"], ">=", 1.5,
-                "recipe = ebp arm; updates/s include sampling on both sides"),
+        _target(
+            "ebp_epoch_time_vs_uniform",
+            ebp["ratio_to_uniform"]["total"],
+            "<=",
+            1.05,
+            "paper Table 2: EBP 0.97-1.02x HER",
+        ),
+        _target(
+            "recipe_env_steps_per_s_vs_sb3",
+            ebp["vs_sb3"]["env_steps_per_s"],
+            ">=",
+            1.5,
+            "recipe = ebp arm (the recipe's default sampler)",
+        ),
+        _target(
+            "recipe_updates_per_s_vs_sb3",
+            ebp["vs_sb3"]["updates_per_s"],
+            ">=",
+            1.5,
+            "recipe = ebp arm; updates/s include sampling on both sides",
+        ),
     ]
     cfg = arms[0].cfg
     return {
@@ -409,20 +514,20 @@ def build_report(args, sched, arms, sb3, load_before, wall_s) -> dict:
             "updates_per_cycle": arms[0].updates_per_cycle,
             "timed_cycles_per_arm": sched["epochs"] * sched["cycles"],
             "interleave": "cycle by cycle, round robin over uniform/ebp/per/sb3, first arm "
-                          "rotating each cycle; warmup cycles untimed",
+            "rotating each cycle; warmup cycles untimed",
             "not_timed": "test episodes, logging, checkpoints (recipe); SB3 learn() setup",
         },
         "arms": results,
         "sb3": {
             **peer,
             "config": "DDPG MultiInputPolicy net_arch=[256,256,256], HerReplayBuffer future "
-                      "n_sampled_goal=4, train_freq=(episodes_per_cycle, 'episode'), "
-                      "gradient_steps=batches, learning_starts=0, tau=1-polyak every step, "
-                      "NormalActionNoise(0.2*max_u), no obs normalisation",
+            "n_sampled_goal=4, train_freq=(episodes_per_cycle, 'episode'), "
+            "gradient_steps=batches, learning_starts=0, tau=1-polyak every step, "
+            "NormalActionNoise(0.2*max_u), no obs normalisation",
             "timing": "timers wrapped around model.collect_rollouts (collect) and model.train "
-                      "(train = HER sampling + updates + polyak) on the instance; one "
-                      "learn(total_timesteps=env_steps_per_cycle, reset_num_timesteps=False) "
-                      "per cycle",
+            "(train = HER sampling + updates + polyak) on the instance; one "
+            "learn(total_timesteps=env_steps_per_cycle, reset_num_timesteps=False) "
+            "per cycle",
         },
         "targets": targets,
     }
@@ -430,25 +535,33 @@ def build_report(args, sched, arms, sb3, load_before, wall_s) -> dict:
 
 def print_report(report: dict) -> None:
     sched = report["schedule"]
-    print(f"\n{sched['env_id']}: {sched['epochs']} epoch(s) x {sched['cycles']} cycles, "
-          f"{sched['env_steps_per_cycle']} env steps + {sched['updates_per_cycle']} updates "
-          f"(batch {sched['batch_size']}) per cycle, buffer {sched['buffer_size']}, "
-          f"cpu={report['meta']['cpu_model']}, threads={report['meta']['torch_threads']}, "
-          f"load {report['meta']['load_avg_before'][0]:.2f} -> "
-          f"{report['meta']['load_avg_after'][0]:.2f}")
-    print(f"{'arm':8} {'collect s':>9} {'sample s':>9} {'update s':>9} {'total s':>8} "
-          f"{'x uniform':>9} {'(median)':>8} {'steps/s':>8} {'upd/s':>7}")
+    print(
+        f"\n{sched['env_id']}: {sched['epochs']} epoch(s) x {sched['cycles']} cycles, "
+        f"{sched['env_steps_per_cycle']} env steps + {sched['updates_per_cycle']} updates "
+        f"(batch {sched['batch_size']}) per cycle, buffer {sched['buffer_size']}, "
+        f"cpu={report['meta']['cpu_model']}, threads={report['meta']['torch_threads']}, "
+        f"load {report['meta']['load_avg_before'][0]:.2f} -> "
+        f"{report['meta']['load_avg_after'][0]:.2f}"
+    )
+    print(
+        f"{'arm':8} {'collect s':>9} {'sample s':>9} {'update s':>9} {'total s':>8} "
+        f"{'x uniform':>9} {'(median)':>8} {'steps/s':>8} {'upd/s':>7}"
+    )
     for name, rec in report["arms"].items():
         s = rec["seconds_per_epoch"]
-        print(f"{name:8} {s['collect']:9.3f} {s['sample']:9.3f} {s['update']:9.3f} "
-              f"{s['total']:8.3f} {rec['ratio_to_uniform']['total']:9.3f} "
-              f"{rec['ratio_to_uniform_median_cycle']:8.3f} {rec['env_steps_per_s']:8.0f} "
-              f"{rec['updates_per_s']:7.1f}")
+        print(
+            f"{name:8} {s['collect']:9.3f} {s['sample']:9.3f} {s['update']:9.3f} "
+            f"{s['total']:8.3f} {rec['ratio_to_uniform']['total']:9.3f} "
+            f"{rec['ratio_to_uniform_median_cycle']:8.3f} {rec['env_steps_per_s']:8.0f} "
+            f"{rec['updates_per_s']:7.1f}"
+        )
     p = report["sb3"]
     s = p["seconds_per_epoch"]
-    print(f"{'sb3':8} {s['collect']:9.3f} {'(train)':>9} {s['train']:9.3f} {s['total']:8.3f} "
-          f"{s['total'] / report['arms']['uniform']['seconds_per_epoch']['total']:9.3f} "
-          f"{'':8} {p['env_steps_per_s']:8.0f} {p['updates_per_s']:7.1f}")
+    print(
+        f"{'sb3':8} {s['collect']:9.3f} {'(train)':>9} {s['train']:9.3f} {s['total']:8.3f} "
+        f"{s['total'] / report['arms']['uniform']['seconds_per_epoch']['total']:9.3f} "
+        f"{'':8} {p['env_steps_per_s']:8.0f} {p['updates_per_s']:7.1f}"
+    )
     print(f"\n{'target':34} {'value':>7}  {'threshold':>10}  status")
     for t in report["targets"]:
         print(f"{t['name']:34} {t['value']:7.3f}  {t['op']} {t['threshold']:7.2f}  {t['status']}")
@@ -466,6 +579,7 @@ def print_report(report: dict) -> None:
 def plot(report: dict, path: Path) -> None:
     try:
         import matplotlib
+
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
@@ -497,20 +611,42 @@ def plot(report: dict, path: Path) -> None:
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true",
-                        help="CI smoke size: FetchReach, 1 cycle, 2 updates of batch 32")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="CI smoke size: FetchReach, 1 cycle, 2 updates of batch 32",
+    )
     parser.add_argument("--env", help=f"recipe env preset ({FULL['env']})")
-    for key in ("epochs", "cycles", "episodes_per_cycle", "batches", "batch_size",
-                "buffer_size", "warmup", "eval_episodes"):
-        parser.add_argument(f"--{key.replace('_', '-')}", type=int, dest=key,
-                            help=f"default {FULL[key]} ({QUICK[key]} with --quick)")
-    parser.add_argument("--threads", help="torch threads of every arm: auto (every core, the "
-                        "recipe's default) or N; default auto (1 with --quick)")
+    for key in (
+        "epochs",
+        "cycles",
+        "episodes_per_cycle",
+        "batches",
+        "batch_size",
+        "buffer_size",
+        "warmup",
+        "eval_episodes",
+    ):
+        parser.add_argument(
+            f"--{key.replace('_', '-')}",
+            type=int,
+            dest=key,
+            help=f"default {FULL[key]} ({QUICK[key]} with --quick)",
+        )
+    parser.add_argument(
+        "--threads",
+        help="torch threads of every arm: auto (every core, the "
+        "recipe's default) or N; default auto (1 with --quick)",
+    )
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--out", type=Path, default=None,
-                        help="folder for training_overhead.json and .png (default "
-                             "benchmarks/results; with --quick a temporary folder, so a smoke "
-                             "run never overwrites the committed results)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="folder for training_overhead.json and .png (default "
+        "benchmarks/results; with --quick a temporary folder, so a smoke "
+        "run never overwrites the committed results)",
+    )
     return parser.parse_args(argv)
 
 
@@ -523,8 +659,11 @@ def main(argv=None) -> None:
     if sched["threads"] != "auto":
         sched["threads"] = int(sched["threads"])
     if args.out is None:
-        args.out = (Path(tempfile.mkdtemp(prefix="training_overhead_quick_")) if args.quick
-                    else ROOT / "benchmarks" / "results")
+        args.out = (
+            Path(tempfile.mkdtemp(prefix="training_overhead_quick_"))
+            if args.quick
+            else ROOT / "benchmarks" / "results"
+        )
     torch.set_num_threads(recipe.resolve_threads(sched["threads"]))
     load_before = list(os.getloadavg())
     start = time.perf_counter()
@@ -540,8 +679,11 @@ def main(argv=None) -> None:
             k = i % len(everyone)
             for arm in everyone[k:] + everyone[:k]:
                 arm.cycle()
-            print(f"cycle {i + 1}/{sched['epochs'] * sched['cycles']}: " + " ".join(
-                f"{a.name}={a.times['total'][-1]:.2f}s" for a in everyone), flush=True)
+            print(
+                f"cycle {i + 1}/{sched['epochs'] * sched['cycles']}: "
+                + " ".join(f"{a.name}={a.times['total'][-1]:.2f}s" for a in everyone),
+                flush=True,
+            )
             if (i + 1) % sched["cycles"] == 0:
                 for arm in everyone[k:] + everyone[:k]:
                     arm.end_epoch(i // sched["cycles"])

@@ -21,6 +21,7 @@ import hydra
 import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
+from run_logs import make_logger, rewind_logs
 from utils import (
     GracefulInterrupt,
     Progress,
@@ -29,7 +30,6 @@ from utils import (
     make_agent,
     make_energy,
     make_env,
-    make_logger,
     make_loss,
     make_optimizers,
     make_replay_buffer,
@@ -64,6 +64,8 @@ def main(cfg: DictConfig) -> None:
     run_dir, checkpoint = prepare_run_dir(cfg)
     device = resolve_device(cfg.device)
     logger = make_logger(cfg, run_dir, None if checkpoint is None else checkpoint["logger"])
+    if checkpoint is not None:  # a kill after an epoch's log, before its checkpoint: take it back
+        rewind_logs(logger, cfg.logger.backend, run_dir, checkpoint["progress"]["env_steps"])
     torch.set_num_threads(resolve_threads(cfg.threads))
     seed_everything(cfg.seed)
 

@@ -1,5 +1,5 @@
 """Builders and helpers of ``ddpg_her_ebp.py``: env, collectors, replay buffer, agent, loss,
-normaliser updates, logger, checkpoints (in the layout of TorchRL's sota-implementations).
+normaliser updates, checkpoints (in the layout of TorchRL's sota-implementations).
 
 Data are flat collector frames, one row per env step (keys: ``docs/DESIGN.md``); ``E`` below is
 a number of episodes, ``T`` the horizon, ``B`` a batch size, ``O``/``G``/``A`` the observation,
@@ -35,7 +35,6 @@ from torchrl.modules import MLP, AdditiveGaussianModule, EGreedyModule, TanhModu
 from torchrl.objectives import DDPGLoss, SoftUpdate, group_optimizers
 from torchrl.objectives.utils import ValueEstimators
 from torchrl.objectives.value import TD0Estimator
-from torchrl.record.loggers import Logger, get_logger
 
 from torchrl_ebp.energy import check_energy_params
 from torchrl_ebp.her import goal_steps, uniforms
@@ -567,36 +566,6 @@ class Progress:
         self.add(train_success=episodes["next", "is_success"].reshape(-1)[done].double().mean())
         energy = episodes["next", "trajectory_energy"].reshape(-1)[done]
         self.episode_energy = torch.cat([self.episode_energy, energy])[-buffer_episodes:]
-
-
-def make_logger(cfg: DictConfig, run_dir: Path, state: dict | None) -> Logger:
-    """A TorchRL logger writing under ``run_dir`` (CSV: ``run_dir/scalars/<name>.csv``)."""
-    backend = cfg.logger.backend
-    module = {"tensorboard": "tensorboard", "wandb": "wandb"}.get(backend)
-    if module is not None:
-        try:
-            __import__(module)
-        except ImportError as err:
-            raise RuntimeError(
-                f"logger={backend} needs the {module} package: pip install {module}"
-            ) from err
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if state is not None:
-        state = {**state, "log_dir": str(run_dir.parent.absolute()), "exp_name": run_dir.name}
-    kwargs = {}
-    if backend == "wandb":
-        kwargs["wandb_kwargs"] = dict(
-            offline=cfg.logger.offline,
-            project=cfg.logger.project,
-            config=OmegaConf.to_container(cfg, resolve=True),
-        )
-    return get_logger(
-        backend,
-        logger_name=str(run_dir.parent.absolute()),
-        experiment_name=run_dir.name,
-        state_dict=state,
-        **kwargs,
-    )
 
 
 def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:

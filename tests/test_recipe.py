@@ -45,6 +45,10 @@ def scalar(run_dir: Path, name: str) -> list[tuple[int, float]]:
         return [(int(float(step)), float(value)) for step, value in csv.reader(f)]
 
 
+def steps_of(path: Path) -> list[str]:
+    return [row.split(",")[0] for row in path.read_text().splitlines()]
+
+
 def checkpoint(run_dir: Path) -> dict:
     return torch.load(run_dir / "checkpoint.pt", weights_only=False)
 
@@ -151,6 +155,56 @@ def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler,
     ):
         assert scalar(stopped, name) == scalar(whole, name), name
     assert scalar(stopped, "progress/env_steps")[-1][0] == 6 * steps_per_cycle
+
+
+# runs the recipe with argv[1:], SIGKILLed where epoch 2's checkpoint is written (after the
+# epoch's log_metrics, before checkpoint.pt is replaced)
+KILLED_AT_EPOCH_2_CHECKPOINT = """
+import os, runpy, signal, sys
+sys.path.insert(0, {recipes!r})
+import utils
+save = utils.save_checkpoint
+def save_or_die(run_dir, cfg, progress, *args):
+    if progress.epoch == 2:
+        os.kill(os.getpid(), signal.SIGKILL)
+    save(run_dir, cfg, progress, *args)
+utils.save_checkpoint = save_or_die
+sys.argv = [{recipe!r}, *sys.argv[1:]]
+runpy.run_path({recipe!r}, run_name="__main__")
+"""
+
+
+def test_kill_while_checkpointing_leaves_logs_that_agree_with_the_checkpoint(tmp_path):
+    """kill -9 after epoch 2 is logged and before its checkpoint: the run resumes from epoch
+    1's checkpoint, runs epoch 2 again and its logs equal those of a run never stopped (each
+    epoch's row once, the same values)."""
+    args = ["env=fetch_reach", "sampler=ebp", "epochs=3", *TINY]
+    whole = tmp_path / "whole"
+    assert run(*args, f"run_dir={whole}").returncode == 0
+
+    killed = tmp_path / "killed"
+    script = KILLED_AT_EPOCH_2_CHECKPOINT.format(recipes=str(RECIPE.parent), recipe=str(RECIPE))
+    out = subprocess.run(
+        [sys.executable, "-c", script, *args, f"run_dir={killed}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == -signal.SIGKILL, out.stderr[-3000:]
+    assert checkpoint(killed)["progress"]["epoch"] == 1
+    assert [step for step, _ in scalar(killed, "test/success")] == [300, 600]  # epoch 2 logged
+
+    resumed = run(*args, f"resume={killed}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    logged = sorted(str(p.relative_to(whole)) for p in (whole / "scalars").rglob("*.csv"))
+    assert logged == sorted(str(p.relative_to(killed)) for p in (killed / "scalars").rglob("*.csv"))
+    for name in logged:  # times differ from run to run: their steps must agree
+        if name.startswith("scalars/time/"):
+            assert steps_of(killed / name) == steps_of(whole / name), name
+        else:
+            assert (killed / name).read_text() == (whole / name).read_text(), name
+    assert [step for step, _ in scalar(killed, "test/success")] == [300, 600, 900]
 
 
 def test_resume_refuses_a_checkpoint_of_the_whole_buffer_format(tmp_path, utils):
