@@ -7,7 +7,8 @@ time. Here the stored rows go to immutable chunk files ``run_dir/buffer/rows-<fi
 buffer's round-robin writer puts them), and each checkpoint's manifest lists the chunks that
 rebuild its storage. Files are written to a temporary name and renamed; the caller renames
 ``checkpoint.pt`` last and then calls :func:`remove_unlisted`, so a kill at any point leaves
-the previous checkpoint and every file it lists intact.
+the previous checkpoint and every file it lists intact. The manifest keeps each file's size
+and CRC-32, and a resume checks them before it reads the buffer.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import os
 import shutil
 import uuid
+import zlib
 from pathlib import Path
 
 import torch
@@ -45,18 +47,58 @@ def save_buffer(rb: TensorDictReplayBuffer, run_dir: Path, rows: int, previous: 
         data = rb.storage.get(torch.arange(first, rows) % capacity)
         name = f"rows-{first:012d}-{rows:012d}.pt"
         _atomic_save(data.to_dict(), folder / name)
-        chunks.append({"file": name, "first": first, "stop": rows})
+        chunks.append({"file": name, "first": first, "stop": rows, **fingerprint(folder / name)})
     chunks = [chunk for chunk in chunks if chunk["stop"] > rows - capacity]  # still in use
     state = f"state-{rows:012d}-{uuid.uuid4().hex[:8]}"
     rb.sampler.dumps(folder / f"{state}.tmp" / "sampler")
     rb.writer.dumps(folder / f"{state}.tmp" / "writer")
     os.replace(folder / f"{state}.tmp", folder / state)
-    return {"rows": rows, "chunks": chunks, "state": state}
+    files = {
+        str(path.relative_to(folder)): fingerprint(path)
+        for path in sorted((folder / state).rglob("*"))
+        if path.is_file()
+    }
+    return {"rows": rows, "chunks": chunks, "state": state, "files": files}
+
+
+def fingerprint(path: Path) -> dict:
+    """``{"bytes": size, "crc32": checksum}`` of a file (read in 1 MiB blocks)."""
+    crc = 0
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            crc = zlib.crc32(block, crc)
+    return {"bytes": path.stat().st_size, "crc32": crc}
+
+
+def check_buffer_files(run_dir: Path, manifest: dict) -> None:
+    """Raises ``ValueError`` naming the first file the manifest lists that is missing, or
+    whose size or checksum differs from what the checkpoint recorded (manifests written
+    before the fingerprints were kept are not checked)."""
+    folder = Path(run_dir) / FOLDER
+    listed = {chunk["file"]: chunk for chunk in manifest["chunks"]} | manifest.get("files", {})
+    for name, recorded in listed.items():
+        if "bytes" not in recorded:
+            continue
+        path = folder / name
+        found = fingerprint(path) if path.is_file() else None
+        if found != {"bytes": recorded["bytes"], "crc32": recorded["crc32"]}:
+            what = (
+                "is missing"
+                if found is None
+                else (f"has {found['bytes']} bytes (crc32 {found['crc32']:08x})")
+            )
+            raise ValueError(
+                f"resume: the replay-buffer file {path} {what}; the checkpoint recorded "
+                f"{recorded['bytes']} bytes (crc32 {recorded['crc32']:08x}). The run directory "
+                "was changed or damaged after its checkpoint, so the buffer cannot be rebuilt: "
+                "restore the directory from a copy, or start a new run."
+            )
 
 
 def load_buffer(rb: TensorDictReplayBuffer, run_dir: Path, manifest: dict) -> None:
     """Refills an empty ``rb`` from the chunks of ``manifest`` and restores its sampler and
     writer, as :func:`save_buffer` saved them."""
+    check_buffer_files(run_dir, manifest)
     folder = Path(run_dir) / FOLDER
     capacity = rb.storage.max_size
     for chunk in manifest["chunks"]:  # in write order: a later chunk overwrites older slots

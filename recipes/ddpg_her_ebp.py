@@ -25,6 +25,7 @@ from run_logs import make_logger, rewind_logs
 from utils import (
     GracefulInterrupt,
     Progress,
+    check_config,
     check_env,
     load_checkpoint,
     make_agent,
@@ -61,6 +62,7 @@ from torchrl_ebp.analysis import energy_td_correlation
 def main(cfg: DictConfig) -> None:
     # ---- run directory, device, seeds: every input error is raised here, before any work
     check_collector_config(cfg)
+    check_config(cfg)
     run_dir, checkpoint = prepare_run_dir(cfg)
     device = resolve_device(cfg.device)
     logger = make_logger(cfg, run_dir, None if checkpoint is None else checkpoint["logger"])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 import random
 import signal
@@ -234,6 +235,64 @@ def make_replay_buffer(cfg: DictConfig, reward_fn: Callable) -> TensorDictReplay
     return TensorDictReplayBuffer(
         storage=IndexSelectStorage(cfg.buffer_size), sampler=sampler, batch_size=cfg.batch_size
     )
+
+
+def _int_at_least(low: int):
+    return lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= low, f"an int >= {low}"
+
+
+def _real_in(low: float, high: float, open_low: bool = False):
+    def ok(v) -> bool:
+        real = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        return real and (v > low if open_low else v >= low) and v <= high
+
+    if high == math.inf:
+        return ok, f"a finite number {'>' if open_low else '>='} {low}"
+    return ok, f"a number in {'(' if open_low else '['}{low}, {high}]"
+
+
+_POSITIVE, _FRACTION = _real_in(0, math.inf, open_low=True), _real_in(0, 1)
+_CONFIG_RANGES = {  # key: (predicate, what it expects)
+    "seed": _int_at_least(0),
+    "epochs": _int_at_least(1),
+    "cycles": _int_at_least(1),
+    "episodes_per_cycle": _int_at_least(1),
+    "batches": _int_at_least(1),
+    "eval_episodes": _int_at_least(1),
+    "batch_size": _int_at_least(1),
+    "buffer_size": _int_at_least(1),
+    "her.ratio": _FRACTION,
+    "optim.actor_lr": _POSITIVE,
+    "optim.critic_lr": _POSITIVE,
+    "optim.polyak": _FRACTION,
+    "optim.action_l2": _real_in(0, math.inf),
+    "exploration.noise_eps": _real_in(0, math.inf),
+    "exploration.random_eps": _FRACTION,
+    "analysis.energy_td_every": _int_at_least(0),
+    "analysis.trajectories": _int_at_least(1),
+    "normalizer.clip_obs": _POSITIVE,
+    "normalizer.clip_range": _POSITIVE,
+    "normalizer.eps": _POSITIVE,
+}
+
+
+def check_config(cfg: DictConfig) -> None:
+    """The schedule, HER, optimiser, exploration and normaliser keys, checked before any work:
+    a bad value raises ``ValueError`` naming the key and its allowed range."""
+    for key, (valid, expected) in _CONFIG_RANGES.items():
+        value = OmegaConf.select(cfg, key)
+        if not valid(value):
+            raise ValueError(f"{key}={value!r}: expected {expected}.")
+    hidden = cfg.network.hidden
+    if not (len(hidden) and all(_int_at_least(1)[0](width) for width in hidden)):
+        raise ValueError(f"network.hidden={list(hidden)!r}: expected a list of ints >= 1.")
+    cycle = cfg.collector.num_workers * cfg.episodes_per_cycle * cfg.env.horizon
+    if cfg.buffer_size < cycle:
+        raise ValueError(
+            f"buffer_size={cfg.buffer_size}: smaller than one cycle's {cycle} frames "
+            f"(collector.num_workers × episodes_per_cycle × T = {cfg.collector.num_workers} × "
+            f"{cfg.episodes_per_cycle} × {cfg.env.horizon}); a cycle would overwrite itself."
+        )
 
 
 def updates_per_cycle(cfg: DictConfig) -> int:

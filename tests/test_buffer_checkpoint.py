@@ -4,6 +4,7 @@ wraps, and a save killed before its checkpoint leaves the previous one whole."""
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
@@ -152,3 +153,33 @@ def test_rows_behind_the_previous_checkpoint_are_refused(tmp_path, make_frames):
     manifest = bc.save_buffer(rb, tmp_path, fill(rb, make_frames, [2])[-1], None)
     with pytest.raises(ValueError, match="rows=5: fewer than the 10"):
         bc.save_buffer(rb, tmp_path, 5, manifest)
+
+
+@pytest.mark.parametrize("damage", ["truncated chunk", "flipped byte", "missing state file"])
+def test_a_damaged_buffer_file_is_refused_naming_it(tmp_path, make_frames, damage):
+    """A chunk cut to 0 bytes, one byte changed in the sampler's state, a deleted state file:
+    the load refuses before it reads anything, naming the file and the recorded size."""
+    rb = buffer(40, "per")
+    manifest = bc.save_buffer(rb, tmp_path, fill(rb, make_frames, [2, 1])[-1], None)
+    folder = tmp_path / "buffer"
+    state_files = sorted(p for p in (folder / manifest["state"]).rglob("*") if p.is_file())
+    assert {str(p.relative_to(folder)) for p in state_files} == set(manifest["files"])
+    if damage == "truncated chunk":
+        path = folder / manifest["chunks"][0]["file"]
+        recorded = path.stat().st_size
+        path.write_bytes(b"")
+        expected = rf"{re.escape(str(path))} has 0 bytes .*recorded {recorded} bytes"
+    elif damage == "flipped byte":
+        path = max(state_files, key=lambda p: p.stat().st_size)
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 0x01
+        path.write_bytes(bytes(data))
+        expected = rf"{re.escape(str(path))} has {len(data)} bytes \(crc32 [0-9a-f]{{8}}\).*recorded {len(data)}"
+    else:
+        path = state_files[0]
+        path.unlink()
+        expected = rf"{re.escape(str(path))} is missing"
+    fresh = buffer(40, "per")
+    with pytest.raises(ValueError, match=expected):
+        bc.load_buffer(fresh, tmp_path, manifest)
+    assert len(fresh) == 0  # nothing was read

@@ -21,6 +21,7 @@ carry from one step to the next (see :func:`energy_step`).
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import torch
@@ -113,26 +114,50 @@ def check_energy_params(
                 f"{name}={sl} selects {sl.stop - sl.start} entries of the achieved goal; "
                 f"expected {width} ({what})."
             )
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be a finite positive time step (the env's dt), got {dt!r}.")
-    if clip_max is not None and not (math.isfinite(clip_max) and clip_max >= 0):
-        raise ValueError(f"clip_max must be None or a finite value >= 0, got {clip_max!r}.")
-    inertia, weights = tuple(float(v) for v in inertia), tuple(float(v) for v in weights)
-    if len(inertia) != 3:
-        raise ValueError(f"inertia must be (I_x, I_y, I_z), got {inertia!r}.")
-    if len(weights) != 3:
-        raise ValueError(f"weights must be (potential, kinetic, rotational), got {weights!r}.")
+    dt = _real(dt, "dt", "a finite time step > 0 (the env's dt)", lambda v: v > 0)
+    gravity = _real(gravity, "gravity", "a finite value >= 0 (m/s², 9.81 on Earth)", _nonneg)
+    mass = _real(mass, "mass", "a finite mass > 0 (the paper uses 1)", lambda v: v > 0)
+    if clip_max is not None:
+        clip_max = _real(clip_max, "clip_max", "None or a finite value >= 0", _nonneg)
+    inertia = _triple(inertia, "inertia", "(I_x, I_y, I_z)")
+    weights = _triple(weights, "weights", "(potential, kinetic, rotational)")
     return dict(
         pos=pos,
         quat=quat,
-        dt=float(dt),
-        gravity=float(gravity),
-        mass=float(mass),
+        dt=dt,
+        gravity=gravity,
+        mass=mass,
         inertia=inertia,
         weights=weights,
-        clip_max=None if clip_max is None else float(clip_max),
+        clip_max=clip_max,
         wrap_angles=bool(wrap_angles),
     )
+
+
+def _nonneg(value: float) -> bool:
+    return value >= 0
+
+
+def _real(value, name: str, expected: str, valid) -> float:
+    """``value`` as a float when it is a finite real number (Python or NumPy scalar, or a
+    one-element tensor) that ``valid`` accepts; a ``ValueError`` naming ``name`` otherwise."""
+    if isinstance(value, Tensor) and value.numel() == 1:
+        value = value.item()
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value) and valid(float(value))):
+        raise ValueError(f"{name} must be {expected}, got {value!r}.")
+    return float(value)
+
+
+def _triple(values, name: str, what: str) -> tuple[float, float, float]:
+    """Three finite values >= 0 named ``what`` (e.g. the inertia); ``ValueError`` otherwise."""
+    if isinstance(values, (str, bytes)) or not isinstance(values, (Sequence, Tensor)):
+        raise ValueError(f"{name} must be {what}, three finite values >= 0, got {values!r}.")
+    values = list(values.tolist() if isinstance(values, Tensor) else values)
+    if len(values) != 3:
+        raise ValueError(f"{name} must be {what}, three finite values >= 0, got {values!r}.")
+    expected = f"{what}, three finite values >= 0"
+    return tuple(_real(v, f"{name}[{i}]", expected, _nonneg) for i, v in enumerate(values))
 
 
 def _check_finite(x: Tensor, name: str) -> None:
@@ -148,6 +173,8 @@ def _wrap(angle: Tensor) -> Tensor:
 def _motion(prev_ag: Tensor, ag: Tensor, p: dict, keepdim: bool = False) -> tuple[Tensor, Tensor]:
     """``(w_k E_k + w_r E_r of state ag reached from prev_ag, its height gain)``, both ``[...]``
     (``[..., 1]`` with ``keepdim``)."""
+    if not ag.is_floating_point():  # integer goals (e.g. grid positions): energies in floats
+        prev_ag, ag = prev_ag.to(torch.get_default_dtype()), ag.to(torch.get_default_dtype())
     two_dt2 = 2 * p["dt"] ** 2
     dpos = ag[..., p["pos"]] - prev_ag[..., p["pos"]]
     energy = (dpos * dpos).sum(-1, keepdim=keepdim).mul_(p["weights"][1] * p["mass"] / two_dt2)

@@ -103,6 +103,33 @@ def goal_steps(
     )
 
 
+def _check_reward(reward, B: int, device: torch.device) -> torch.Tensor:
+    """``reward_fn``'s output as a tensor of ``B`` finite rewards (an array or a list is taken
+    as one); ``TypeError``/``ValueError`` naming ``reward_fn`` otherwise. The finiteness check
+    runs on CPU only: on CUDA it would make every batch wait for the device."""
+    if not isinstance(reward, torch.Tensor):
+        try:
+            reward = torch.as_tensor(reward, device=device)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise TypeError(
+                f"HER relabel: reward_fn must return a tensor of B={B} rewards (an array or a "
+                f"list of numbers is converted); got {type(reward).__name__}: {err}"
+            ) from err
+    if reward.numel() != B:
+        raise ValueError(
+            f"HER relabel: reward_fn must return one reward per sample ([B] or [B, 1], B={B}); "
+            f"got shape {tuple(reward.shape)}."
+        )
+    if reward.device.type == "cpu" and not bool(torch.isfinite(reward).all()):
+        bad = int((~torch.isfinite(reward)).sum())
+        raise ValueError(
+            f"HER relabel: reward_fn returned {bad} non-finite rewards (NaN or inf) of {B}; "
+            "rewards are stored as the critic's targets and must be finite (check the goals "
+            "in the buffer and the reward function)."
+        )
+    return reward
+
+
 def relabel(
     batch: TensorDictBase,
     goal: torch.Tensor,
@@ -155,12 +182,7 @@ def relabel(
     new_goal = torch.where(take, goal, desired)
     next_desired = batch.get(next_goal_key, None)
     new_next_goal = new_goal if next_desired is None else torch.where(take, goal, next_desired)
-    reward = reward_fn(achieved, new_next_goal)
-    if reward.numel() != B:
-        raise ValueError(
-            f"HER relabel: reward_fn must return one reward per sample ([B] or [B, 1], B={B}); "
-            f"got shape {tuple(reward.shape)}."
-        )
+    reward = _check_reward(reward_fn(achieved, new_next_goal), B, desired.device)
     stored = batch.get(reward_key, None)
     reward = (
         reward.reshape(B, 1) if stored is None else reward.reshape(stored.shape).to(stored.dtype)

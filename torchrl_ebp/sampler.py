@@ -47,6 +47,7 @@ from __future__ import annotations
 import math
 import threading
 import warnings
+from numbers import Integral
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -64,7 +65,7 @@ from torchrl_ebp.her import (
     uniform_int,
     uniforms,
 )
-from torchrl_ebp.trajectories import TrajectoryIndex, WriteResult
+from torchrl_ebp.trajectories import TrajectoryIndex, WriteResult, reused_ids
 
 __all__ = ["EnergyPrioritizedSampler", "HERPrioritizedSampler"]
 
@@ -177,6 +178,7 @@ class _Hindsight:
         self._reset_pending()
         self._warned_uniform = False
         self._local = threading.local()
+        self._hook_seen = False  # the buffer has called _set_sample_names with a stash
 
     # ---- writes -----------------------------------------------------------------------------
     def mark_update(self, index, *, storage: Storage | None = None) -> None:
@@ -215,8 +217,7 @@ class _Hindsight:
         try:
             rows = self._read_rows(table, slots)
         except Exception:
-            self._flush()
-            self._apply(WriteResult(slots[:0], traj_index.abandon(slots)))
+            self._refuse(table, slots)
             raise
         if not slots.numel():
             return
@@ -254,9 +255,29 @@ class _Hindsight:
         self._pending_mask.index_fill_(0, slots, False)
         self._apply(self._write(slots, done, key, energy))
 
-    def _read_rows(self, table: TensorDictBase, slots: torch.Tensor):
+    def _refuse(self, table: TensorDictBase, slots: torch.Tensor) -> None:
+        """Records a write the sampler refused: the storage holds its rows, none may be drawn.
+
+        When their done flags and ids can be read, the rows are recorded and then marked
+        overwritten: their trajectories are never sampleable, and one still unfinished keeps
+        absorbing its later steps (so its tail is never taken for a whole trajectory), while
+        other envs' trajectories are untouched. Otherwise every open trajectory is given up.
+        """
+        self._flush()
+        index = self._index
+        try:
+            done, key, _ = self._read_rows(table, slots, check=False)
+        except Exception:  # no done flags or ids: no open trajectory can be trusted
+            self._apply(WriteResult(slots[:0], index.abandon(slots)))
+            return
+        written = self._write(slots, done, key, None)
+        removed = torch.cat((written.removed, index.invalidate(slots)))
+        self._apply(WriteResult(written.completed[:0], removed))
+
+    def _read_rows(self, table: TensorDictBase, slots: torch.Tensor, *, check: bool = True):
         """``(done, key, energy)`` of the rows written at ``slots`` ``[n]``, as stored (``key``,
-        ``energy`` ``None`` when not used). Raises for rows the sampler cannot record.
+        ``energy`` ``None`` when not used). Raises for rows the sampler cannot record; with
+        ``check=False`` reads the done flags and ids only, unchecked.
 
         One gather per column; the energy check is one reduction and one host sync.
         """
@@ -267,8 +288,17 @@ class _Hindsight:
         key = None
         if self._index.keyed:
             key = _per_step(table, self.traj_key, "trajectory ids").index_select(0, slots)
+            reused = reused_ids(key, done) if check and slots.numel() > 1 else key[:0]
+            if reused.numel():
+                raise ValueError(
+                    f"Trajectory ids {reused[:5].tolist()} ({self.traj_key!r}) go on after "
+                    "their episode's done in one write: two envs share these ids, or an id was "
+                    "reused for a new episode, and their steps would be merged into one "
+                    "trajectory. Give every episode its own id (TorchRL's collectors do; for "
+                    "frames of several envs, e.g. env_index * 10**9 + episode)."
+                )
         energy = None
-        if self._needs_energy:
+        if self._needs_energy and check:
             energy = _per_step(table, self.energy_key, _ENERGY_HINT).index_select(0, slots)
             if slots.numel():
                 low, high = torch.aminmax(energy)  # NaN propagates to both
@@ -346,7 +376,8 @@ class _Hindsight:
             # (M P_i)^-β / max_j (M P_j)^-β = (p_i / p_min)^-β, p_min over the drawable rows
             positive = priority > 0
             p_min = torch.where(positive, priority, torch.inf).min()
-            weight = torch.where(positive, (priority / p_min).pow(-beta), 0.0).float()
+            ratio = (priority.log() - p_min.log()).mul_(-beta).exp_()  # no overflow of p/p_min
+            weight = torch.where(positive, ratio, 0.0).float()
         # cdf[-1] / cdf[-1] == 1 exactly and u < 1, so searchsorted needs no clamp
         return _Tables(steps_cdf, steps_total, cdf.div_(total), weight, uniform)
 
@@ -361,7 +392,12 @@ class _Hindsight:
         self._flush()
         return self._sampleable_tables().steps_total
 
-    def _check_sampleable(self, storage: Storage) -> tuple[TensorDictBase, _Tables]:
+    def _check_sampleable(self, storage: Storage, batch_size) -> tuple[TensorDictBase, _Tables]:
+        if isinstance(batch_size, bool) or not isinstance(batch_size, Integral) or batch_size < 1:
+            raise ValueError(
+                f"batch_size={batch_size!r}: expected an int >= 1 (the sampled transitions), "
+                "passed as rb.sample(batch_size) or ReplayBuffer(batch_size=...)."
+            )
         if len(storage) == 0:
             raise RuntimeError(
                 "Cannot sample from an empty replay buffer: extend it with collected frames first."
@@ -439,6 +475,14 @@ class _Hindsight:
         if goal_slots.device != achieved.device:
             goal_slots = goal_slots.to(achieved.device)
         goal = achieved.index_select(0, goal_slots)
+        if getattr(self._local, "pending", None) is not None and not self._hook_seen:
+            raise RuntimeError(
+                f"{type(self).__name__}: the previous sample's batch was never relabeled: the "
+                "replay buffer did not pass it to the sampler's _set_sample_names hook (TorchRL's "
+                "ReplayBuffer._sample calls it in torchrl 0.15). Batches would leave with their "
+                "stored goals. Sample through rb.sample() of a TorchRL ReplayBuffer (torchrl "
+                "0.15.x); if that is what you did, this TorchRL version changed the hook."
+            )
         self._local.pending = (goal, u_coin < self.her_ratio)
         return slots
 
@@ -447,6 +491,7 @@ class _Hindsight:
         if pending is None:
             return data
         self._local.pending = None
+        self._hook_seen = True  # the buffer calls the hook: a stale stash is a failed sample
         goal, mask = pending
         if not is_tensor_collection(data) or data.batch_size[:1] != goal.shape[:1]:
             raise RuntimeError(
@@ -505,6 +550,7 @@ class _Hindsight:
 
     def __setstate__(self, state):
         self.__dict__.update(state)
+        self.__dict__.setdefault("_hook_seen", False)  # pickled before the hook guard
         self._local = threading.local()
 
 
@@ -629,13 +675,17 @@ class EnergyPrioritizedSampler(_Hindsight, Sampler):
                 1, energy.numel() + 1, dtype=energy.dtype, device=energy.device
             )
             energy = rank.reciprocal()
-        return torch.where(drawable, energy if self.alpha == 1 else energy.pow(self.alpha), 0.0)
+        # P ∝ E^α is scale-free: dividing by the largest drawable E first keeps E^α within
+        # [0, 1] for any finite energies and α (1e308 or α = 1000 would overflow to inf)
+        energy = torch.where(drawable, energy, 0.0)
+        energy = energy / energy.max().clamp_min(torch.finfo(energy.dtype).tiny)
+        return energy if self.alpha == 1 else energy.pow(self.alpha)
 
     def _weight_exponent(self) -> float | None:
         return self.beta
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
-        table, tables = self._check_sampleable(storage)
+        table, tables = self._check_sampleable(storage, batch_size)
         if tables.uniform and not self._warned_uniform:
             self._warned_uniform = True
             warnings.warn(
@@ -785,7 +835,7 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
             PrioritizedSampler.update_priority(self, index[keep], priority, storage=storage)
 
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
-        table, tables = self._check_sampleable(storage)
+        table, tables = self._check_sampleable(storage, batch_size)
         index, device = self._index, self.device
         n = len(storage)
         if device.type == "cuda":

@@ -12,7 +12,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-__all__ = ["TrajectoryIndex", "WriteResult", "episode_starts"]
+__all__ = ["TrajectoryIndex", "WriteResult", "episode_starts", "reused_ids"]
 
 
 def episode_starts(done: torch.Tensor) -> torch.Tensor:
@@ -21,6 +21,16 @@ def episode_starts(done: torch.Tensor) -> torch.Tensor:
     first = torch.ones_like(done, dtype=torch.bool)
     first[..., 1:] = done[..., :-1]
     return first
+
+
+def reused_ids(key: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+    """``[r]`` the trajectory ids of one write (``key``, ``done``: ``[n]`` in written order)
+    that have rows after one of their own done rows: an id that ends must not go on, so two
+    envs share it, or it was given to a new episode. Sorted, unique; empty for a sound write."""
+    key, order = torch.sort(key.reshape(-1), stable=True)  # time order kept within an id
+    done = done.reshape(-1).index_select(0, order)
+    after_done = done[:-1] & (key[1:] == key[:-1])
+    return key[1:][after_done].unique()
 
 
 class WriteResult(NamedTuple):
