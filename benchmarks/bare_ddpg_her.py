@@ -19,6 +19,7 @@ The envs are gymnasium's; ``num_envs > 1`` steps the episodes of a cycle togethe
 from __future__ import annotations
 
 import copy
+import sys
 import time
 from pathlib import Path
 
@@ -214,19 +215,94 @@ class BareDDPGHER:
         ep = self.rollout(self.eval_envs, self.eval_episodes, explore=False)
         return float(ep["success"].mean())
 
-    def checkpoint(self, path: Path) -> None:
-        """Nets, optimisers, normalisers and the stored episodes, atomically."""
+    NETS = ("actor", "critic", "actor_t", "critic_t", "actor_opt", "critic_opt")
+
+    def checkpoint(self, path: Path, **extra) -> None:
+        """Nets, optimisers, normalisers, the stored episodes and the RNG states, atomically
+        (``extra``: the caller's counters)."""
         n = min(self.stored, self.size)
         state = dict(
-            actor=self.actor.state_dict(), critic=self.critic.state_dict(),
-            actor_t=self.actor_t.state_dict(), critic_t=self.critic_t.state_dict(),
-            actor_opt=self.actor_opt.state_dict(), critic_opt=self.critic_opt.state_dict(),
-            norm=[vars(self.o_norm), vars(self.g_norm)], stored=self.stored,
+            {name: getattr(self, name).state_dict() for name in self.NETS},
+            norm=[vars(self.o_norm), vars(self.g_norm)], stored=self.stored, resets=self.resets,
             buffer={k: getattr(self, k)[:n] for k in ("obs", "ag", "g", "u")},
+            rng=dict(torch=torch.get_rng_state(), numpy=self.rng.bit_generator.state), **extra,
         )
         torch.save(state, path.with_suffix(".tmp"))
         path.with_suffix(".tmp").replace(path)
 
+    def load(self, path: Path) -> dict:
+        """Restores what :meth:`checkpoint` wrote; returns the whole state (the counters)."""
+        state = torch.load(path, weights_only=False)
+        for name in self.NETS:
+            getattr(self, name).load_state_dict(state[name])
+        for norm, saved in zip((self.o_norm, self.g_norm), state["norm"], strict=True):
+            vars(norm).update(saved)
+        self.stored, self.resets = state["stored"], state["resets"]
+        n = min(self.stored, self.size)
+        for key, value in state["buffer"].items():
+            getattr(self, key)[:n] = value
+        torch.set_rng_state(state["rng"]["torch"])
+        self.rng.bit_generator.state = state["rng"]["numpy"]
+        return state
+
     def close(self) -> None:
         self.envs.close()
         self.eval_envs.close()
+
+
+# ---- as a learner: the reference DDPG + HER curve (issue 14) --------------------------------
+
+
+def learn(args) -> None:
+    """``args.epochs`` epochs of ``args.cycles`` cycles, then ``eval_episodes`` test episodes,
+    logged as the recipe's CSV logger does (``out/scalars/<name>.csv``, ``step,value`` rows at
+    the env step of the epoch's end) and checkpointed; run again to resume."""
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    learner = BareDDPGHER(
+        args.env, seed=args.seed, episodes=args.episodes, batches=args.batches,
+        batch_size=256, buffer_size=1_000_000, gamma=1 - 1 / 50, horizon=50,
+    )
+    epoch, elapsed = 0, 0.0
+    if (out / "checkpoint.pt").is_file():
+        state = learner.load(out / "checkpoint.pt")
+        epoch, elapsed = state["epoch"], state["elapsed"]
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+        from run_logs import truncate_csv
+
+        for csv in (out / "scalars").rglob("*.csv"):  # rows logged after it (a kill)
+            truncate_csv(csv, state["env_steps"])
+    start = time.perf_counter() - elapsed
+    steps_per_epoch = args.cycles * args.episodes * learner.T
+    while epoch < args.epochs:
+        for _ in range(args.cycles):
+            learner.cycle()
+        success = learner.test()
+        epoch += 1
+        steps = epoch * steps_per_epoch
+        for name, value in (("test/success", success), ("time/wall", time.perf_counter() - start),
+                            ("progress/epoch", epoch)):
+            path = out / "scalars" / f"{name}.csv"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with path.open("a") as f:
+                f.write(f"{steps},{float(value)}\n")
+        learner.checkpoint(out / "checkpoint.pt", epoch=epoch, env_steps=steps,
+                           elapsed=time.perf_counter() - start)
+        print(f"epoch={epoch} steps={steps} success={success:.3f} "
+              f"wall={time.perf_counter() - start:.0f}s", flush=True)
+    learner.close()
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description=learn.__doc__)
+    parser.add_argument("--env", default="FetchPush-v4")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--cycles", type=int, default=50)
+    parser.add_argument("--episodes", type=int, default=2, help="episodes per cycle")
+    parser.add_argument("--batches", type=int, default=40, help="updates per cycle")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", required=True, help="logs and checkpoint.pt")
+    learn(parser.parse_args())

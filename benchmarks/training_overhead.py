@@ -176,7 +176,7 @@ class RecipeArm:
         for _ in range(self.updates_per_cycle):
             t0 = time.perf_counter()
             if per:
-                rb.sampler.beta = recipe.per_beta(cfg, self.updates)
+                rb.sampler.beta = recipe.per_beta(cfg, self.updates, recipe.anneal_updates(cfg))
             batch = rb.sample()
             t1 = time.perf_counter()
             loss = self.loss(batch.to(self.device))

@@ -25,6 +25,7 @@ from run_logs import make_logger, rewind_logs
 from utils import (
     GracefulInterrupt,
     Progress,
+    anneal_updates,
     check_config,
     check_env,
     load_checkpoint,
@@ -100,7 +101,7 @@ def main(cfg: DictConfig) -> None:
     train_batches, test_batches = iter(collector), iter(evaluator)
 
     # ---- resume: learner, buffer, counters and RNG states (last, so nothing draws after them)
-    progress = Progress()
+    progress = Progress(anneal_updates=anneal_updates(cfg))
     if checkpoint is not None:
         progress = load_checkpoint(run_dir, checkpoint, loss_module, optimizer, rb)
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)  # this run's (resumed: epochs)
@@ -140,7 +141,7 @@ def main(cfg: DictConfig) -> None:
                 # 2. DDPG updates on relabeled batches
                 for _ in range(updates):
                     if cfg.sampler.name == "per":
-                        rb.sampler.beta = per_beta(cfg, progress.updates)
+                        rb.sampler.beta = per_beta(cfg, progress.updates, progress.anneal_updates)
                     batch = rb.sample()  # [batch_size], relabeled, on the buffer's device (CPU)
                     loss = loss_module(batch.to(device))
                     optimizer.zero_grad()

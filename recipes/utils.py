@@ -305,9 +305,15 @@ def updates_per_cycle(cfg: DictConfig) -> int:
     return max(1, round(cfg.collector.utd_ratio * steps))
 
 
-def per_beta(cfg: DictConfig, updates: int) -> float:
-    """PER's importance exponent, linear from ``beta_init`` to ``beta_final`` over the run."""
-    total = cfg.epochs * cfg.cycles * updates_per_cycle(cfg)
+def anneal_updates(cfg: DictConfig) -> int:
+    """The updates PER's β anneal spans: those of ``epochs`` when the run first starts (kept in
+    the checkpoint, so a resume with a larger ``epochs`` does not stretch or restart it)."""
+    return cfg.epochs * cfg.cycles * updates_per_cycle(cfg)
+
+
+def per_beta(cfg: DictConfig, updates: int, total: int) -> float:
+    """PER's importance exponent: linear from ``beta_init`` to ``beta_final`` over the first
+    ``total`` updates (:func:`anneal_updates`), then ``beta_final``."""
     frac = min(1.0, updates / total)
     return cfg.sampler.beta_init + frac * (cfg.sampler.beta_final - cfg.sampler.beta_init)
 
@@ -592,6 +598,7 @@ class Progress:
     # energy E_traj of every episode collected so far that is still in the buffer
     episode_energy: torch.Tensor = dataclasses.field(default_factory=lambda: torch.zeros(0))
     epoch_sums: dict = dataclasses.field(default_factory=dict)
+    anneal_updates: int = 0  # PER's β anneal budget, fixed at the first start (anneal_updates)
     buffer: dict | None = None  # the manifest of the buffer's last checkpoint (buffer_checkpoint)
 
     def state_dict(self) -> dict:
@@ -723,6 +730,8 @@ def load_checkpoint(run_dir: Path, checkpoint: dict, loss, optimizer, rb) -> Pro
     loss.load_state_dict(checkpoint["loss"])
     optimizer.load_state_dict(checkpoint["optimizer"])
     progress = Progress(**checkpoint["progress"])
+    if not progress.anneal_updates:  # a checkpoint from before the budget was kept: its config's
+        progress.anneal_updates = anneal_updates(OmegaConf.create(checkpoint["config"]))
     load_buffer(rb, run_dir, progress.buffer)
     rng = checkpoint["rng"]
     torch.set_rng_state(rng["torch"])

@@ -207,6 +207,21 @@ def test_kill_while_checkpointing_leaves_logs_that_agree_with_the_checkpoint(tmp
     assert [step for step, _ in scalar(killed, "test/success")] == [300, 600, 900]
 
 
+def test_per_beta_anneals_once_over_the_first_budget_when_resumed_with_more_epochs(tmp_path):
+    """PER, 2 epochs of 3 cycles × 5 updates (a budget of 30 updates), then resumed to 3 epochs.
+    β is set before each update from the updates done: the last update of epoch k reads
+    0.4 + 0.6·min(1, (15k - 1)/30): 0.68, 0.98, then 1.0 (not 0.4 + 0.6·44/45 = 0.987, the anneal
+    stretched over the new 45 updates)."""
+    run_dir = tmp_path / "per"
+    args = ["env=fetch_reach", "sampler=per", *TINY]
+    assert run(*args, "epochs=2", f"run_dir={run_dir}").returncode == 0
+    resumed = run(*args, "epochs=3", f"resume={run_dir}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    beta = scalar(run_dir, "train/per_beta")
+    assert [step for step, _ in beta] == [300, 600, 900]
+    assert [value for _, value in beta] == pytest.approx([0.68, 0.98, 1.0], abs=1e-6)
+
+
 def test_resume_refuses_a_checkpoint_of_the_whole_buffer_format(tmp_path, utils):
     """A checkpoint written before the incremental buffer (``buffer_dir``, two optimizers) is
     refused before any work, naming the version that reads it."""
