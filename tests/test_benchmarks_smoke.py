@@ -2,6 +2,7 @@
 
 Speed is not asserted: this only guards the harness (a CI smoke test).
 """
+
 import json
 import subprocess
 import sys
@@ -10,17 +11,36 @@ from pathlib import Path
 import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "sampler_throughput.py"
-SYSTEMS = {"ebp_her", "uniform_her", "ebp_her_stock", "tdrb_random", "tdrb_index_select", "slice",
-           "prioritized_slice", "torchrl_her", "sb3_her", "gather_floor"}
-SAMPLING_KEYS = {"transitions_per_s", "sample_ms", "floor_transitions_per_s",
-                 "time_ratio_to_floor", "calls_per_repeat"}
+SYSTEMS = {
+    "ebp_her",
+    "uniform_her",
+    "ebp_her_stock",
+    "tdrb_random",
+    "tdrb_index_select",
+    "slice",
+    "prioritized_slice",
+    "torchrl_her",
+    "sb3_her",
+    "gather_floor",
+}
+SAMPLING_KEYS = {
+    "transitions_per_s",
+    "sample_ms",
+    "floor_transitions_per_s",
+    "time_ratio_to_floor",
+    "calls_per_repeat",
+}
 
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
-    proc = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(out)],
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--quick", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "PASS" in proc.stdout or "MISS" in proc.stdout or "N/A" in proc.stdout
     assert (out / "sampler_throughput.png").stat().st_size > 0
@@ -43,8 +63,11 @@ def test_every_system_is_measured_or_skipped_with_a_reason(report):
         assert set(by_size) == {str(n) for n in sizes}, name
         for record in by_size.values():
             if "skipped" in record:
-                assert name in {"ebp_her", "uniform_her", "ebp_her_stock", "tdrb_index_select",
-                                "sb3_her"} and record["skipped"]
+                assert (
+                    name
+                    in {"ebp_her", "uniform_her", "ebp_her_stock", "tdrb_index_select", "sb3_her"}
+                    and record["skipped"]
+                )
                 continue
             assert record["fill_s"] >= 0 and record["memory"]["storage_bytes"] > 0
             assert set(record["batches"]) == {str(b) for b in batch_sizes}
@@ -55,8 +78,9 @@ def test_every_system_is_measured_or_skipped_with_a_reason(report):
                 continue
             insert = record["insert"]
             assert insert["episodes_per_s"] > 0 and insert["ratio_to_plain_extend"] > 0
-            after_write = [row["after_write"] for row in record["batches"].values()
-                           if "after_write" in row]
+            after_write = [
+                row["after_write"] for row in record["batches"].values() if "after_write" in row
+            ]
             assert after_write, name
             for row in after_write:
                 assert "error" in row if name == "torchrl_her" else row["first_ms"] > 0, name
@@ -78,8 +102,12 @@ TRAINING_SCRIPT = SCRIPT.parent / "training_overhead.py"
 
 def test_training_overhead_quick_writes_its_schema(tmp_path):
     """benchmarks/training_overhead.py --quick: every arm timed, ratios and targets reported."""
-    proc = subprocess.run([sys.executable, str(TRAINING_SCRIPT), "--quick", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(TRAINING_SCRIPT), "--quick", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "PASS" in proc.stdout or "MISS" in proc.stdout
     report = json.loads((tmp_path / "training_overhead.json").read_text())
@@ -103,14 +131,21 @@ def test_training_overhead_quick_writes_its_schema(tmp_path):
     assert sb3["env_steps_per_s"] > 0 and sb3["updates_per_s"] > 0
     assert sb3["updates"] == sched["batches"] * sched["cycles"] * sched["epochs"]
     assert [t["name"] for t in report["targets"]] == [
-        "ebp_epoch_time_vs_uniform", "recipe_env_steps_per_s_vs_sb3", "recipe_updates_per_s_vs_sb3"]
+        "ebp_epoch_time_vs_uniform",
+        "recipe_env_steps_per_s_vs_sb3",
+        "recipe_updates_per_s_vs_sb3",
+    ]
     assert all(t["status"] in {"PASS", "MISS"} for t in report["targets"])
 
 
 def test_collector_scaling_quick_writes_its_schema(tmp_path):
     script = SCRIPT.parent / "collector_scaling.py"
-    proc = subprocess.run([sys.executable, str(script), "--quick", "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, str(script), "--quick", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     report = json.loads((tmp_path / "collector_scaling.json").read_text())
     assert report["meta"]["quick"] is True and report["meta"]["versions"]["torchrl"]

@@ -101,9 +101,7 @@ def test_ring_wraps_keep_the_live_chunks_and_rebuild_the_same_buffer(tmp_path, m
     assert ids.tolist() == [7, 5]
 
 
-def test_a_save_killed_before_its_checkpoint_leaves_the_previous_one_whole(
-    tmp_path, make_frames
-):
+def test_a_save_killed_before_its_checkpoint_leaves_the_previous_one_whole(tmp_path, make_frames):
     rb = buffer(100)
     rows = fill(rb, make_frames, [2])
     kept = bc.save_buffer(rb, tmp_path, rows[-1], None)
@@ -174,7 +172,8 @@ def test_a_damaged_buffer_file_is_refused_naming_it(tmp_path, make_frames, damag
         data = bytearray(path.read_bytes())
         data[len(data) // 2] ^= 0x01
         path.write_bytes(bytes(data))
-        expected = rf"{re.escape(str(path))} has {len(data)} bytes \(crc32 [0-9a-f]{{8}}\).*recorded {len(data)}"
+        name, size = re.escape(str(path)), len(data)
+        expected = rf"{name} has {size} bytes \(crc32 [0-9a-f]{{8}}\).*recorded {size}"
     else:
         path = state_files[0]
         path.unlink()

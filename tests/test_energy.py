@@ -180,3 +180,77 @@ def test_energy_step_rejects_non_finite_goals():
     batch_bad[2, 2] = float("nan")  # only the height of one env
     with pytest.raises(ValueError, match="non-finite"):
         energy_step(batch_ok, batch_bad, torch.zeros(4, 1), **params)
+
+
+def _axis_quaternion(axis: int, angle: float) -> list[float]:
+    """(w, x, y, z) of a rotation by ``angle`` about axis 0 (x), 1 (y) or 2 (z)."""
+    q = [math.cos(angle / 2), 0.0, 0.0, 0.0]
+    q[1 + axis] = math.sin(angle / 2)
+    return q
+
+
+def _hamilton(p: list[float], q: list[float]) -> list[float]:
+    """The Hamilton product p ⊗ q of (w, x, y, z) quaternions, written out."""
+    a1, b1, c1, d1 = p
+    a2, b2, c2, d2 = q
+    return [
+        a1 * a2 - b1 * b2 - c1 * c2 - d1 * d2,
+        a1 * b2 + b1 * a2 + c1 * d2 - d1 * c2,
+        a1 * c2 - b1 * d2 + c1 * a2 + d1 * b2,
+        a1 * d2 + b1 * c2 - c1 * b2 + d1 * a2,
+    ]
+
+
+@pytest.mark.parametrize(
+    "roll, pitch, yaw", [(0.3, -0.4, 1.1), (-2.5, 0.9, -0.2), (1.2, 1.3, 2.9), (0.05, -1.45, -3.0)]
+)
+def test_quaternion_to_euler_of_composed_roll_pitch_yaw(roll, pitch, yaw):
+    """q = q_z(yaw) ⊗ q_y(pitch) ⊗ q_x(roll) (ZYX, every cross term non-zero) gives back
+    (roll, pitch, yaw) for |pitch| < π/2; so does -q, and a scaled q."""
+    q = _hamilton(
+        _axis_quaternion(2, yaw), _hamilton(_axis_quaternion(1, pitch), _axis_quaternion(0, roll))
+    )
+    q = torch.tensor(q, dtype=torch.float64)
+    expected = torch.tensor([roll, pitch, yaw], dtype=torch.float64)
+    for variant in (q, -q, 3.7 * q):
+        torch.testing.assert_close(quaternion_to_euler(variant), expected, rtol=0, atol=1e-12)
+
+
+def test_every_constant_enters_its_own_term():
+    """Three states of a 7-dim goal (position, quaternion), dt = 0.5 (2 dt² = 0.5), m = 2,
+    g = 10, I = (1, 2, 3), weights (w_p, w_k, w_r) = (0.5, 2, 3):
+
+    s0 at (0, 0, 0), identity; s1 at (1, 0, 1), rolled by 0.2; s2 at (1, 2, 1), yawed by 0.3.
+    E(1) = w_p m g·1 + w_k m |(1,0,1)|²/0.5 + w_r (I_x 0.2²)/0.5 = 10 + 16 + 0.24 = 26.24
+    E(2) = w_p m g·1 + w_k m |(0,2,0)|²/0.5 + w_r (I_x 0.2² + I_z 0.3²)/0.5 = 10 + 32 + 1.86
+    so e = (26.24, 43.86 - 26.24 = 17.62), and (20, 17.62) with clip_max = 20.
+    """
+    goals = torch.tensor(
+        [
+            [0.0, 0.0, 0.0, *_axis_quaternion(0, 0.0)],
+            [1.0, 0.0, 1.0, *_axis_quaternion(0, 0.2)],
+            [1.0, 2.0, 1.0, *_axis_quaternion(2, 0.3)],
+        ],
+        dtype=torch.float64,
+    )
+    params = dict(
+        pos=slice(0, 3),
+        quat=slice(3, 7),
+        dt=0.5,
+        gravity=10.0,
+        mass=2.0,
+        inertia=(1.0, 2.0, 3.0),
+        weights=(0.5, 2.0, 3.0),
+    )
+    energy = transition_energy(goals, **params)
+    torch.testing.assert_close(energy, torch.tensor([26.24, 17.62], dtype=torch.float64))
+    clipped = transition_energy(goals, **params, clip_max=20.0)
+    torch.testing.assert_close(clipped, torch.tensor([20.0, 17.62], dtype=torch.float64))
+    torch.testing.assert_close(
+        trajectory_energy(goals, **params), torch.tensor(43.86, dtype=torch.float64)
+    )
+    # the streaming step gives the same numbers from the same constants
+    checked = check_energy_params(7, **params)
+    e0, motion = energy_step(goals[0], goals[1], torch.zeros(1, dtype=torch.float64), **checked)
+    e1, _ = energy_step(goals[1], goals[2], motion, **checked)
+    torch.testing.assert_close(torch.cat([e0, e1]), energy)

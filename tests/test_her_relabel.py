@@ -188,3 +188,21 @@ def test_relabeled_fraction_and_rewards(make_frames, reward_fn, her_ratio):
     last = batch["her_relabeled"] & (batch["step"] == batch["length"] - 1)
     assert (batch["next", "reward"][last] == 0).all()
     assert (batch["next", "reward"][~batch["her_relabeled"]] == -1).all()
+
+
+def test_rewards_are_scored_against_the_next_desired_goal():
+    """Rows kept (no relabel) score ("next", "achieved_goal") against ("next", "desired_goal"),
+    not against "desired_goal": here the next goal is reached and the current one is not, and
+    the library's own fetch_reward scores them."""
+    ag_next = torch.tensor([[1.0, 2.0, 3.0], [0.5, 0.5, 0.5]])
+    batch = TensorDict(
+        {
+            "desired_goal": ag_next + 1.0,  # 1.7 m away
+            ("next", "desired_goal"): ag_next + 0.01,  # 1.7 cm away: reached
+            ("next", "achieved_goal"): ag_next,
+            ("next", "reward"): torch.full((2, 1), 5.0),
+        },
+        [2],
+    )
+    out = her.relabel(batch, torch.zeros(2, 3), torch.zeros(2, dtype=torch.bool), her.fetch_reward)
+    assert out["next", "reward"].squeeze(-1).tolist() == [0.0, 0.0]

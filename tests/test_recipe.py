@@ -351,7 +351,7 @@ def test_smoke_one_short_epoch(tmp_path, preset):
     assert out.returncode == 0, out.stderr[-3000:]
     horizon = OmegaConf.load(run_dir / "config.yaml").env.horizon
     assert scalar(run_dir, "progress/env_steps") == [(2 * horizon, 2.0 * horizon)]
-    assert 0.0 <= scalar(run_dir, "test/success")[0][1] <= 1.0
+    assert scalar(run_dir, "test/success")[0][1] in (0.0, 1.0)  # one test episode
     if preset.startswith("hand"):  # the quaternion term, recomputed from the run's buffer
         breakdown = subprocess.run(
             [
@@ -473,38 +473,39 @@ def test_exploration_adds_noise_then_random_actions(utils):
 
 
 def test_normaliser_update_uses_relabeled_goals(utils):
-    """Goals of the stats: the real goal with prob 1 - ratio, else a future achieved goal."""
+    """Goals of the stats: the real goal with prob 1 - ratio, else the achieved goal of a step
+    after the drawn one in the same episode (``future``), paired row by row with the drawn
+    observations."""
     cfg = compose("env=fetch_reach", "her.ratio=0.8")
     T, E = 50, 40
-    t = torch.arange(T).repeat(E)
-    achieved = torch.stack(
-        [t.float(), torch.zeros_like(t, dtype=torch.float), torch.zeros_like(t, dtype=torch.float)],
-        -1,
-    )
+    t = torch.arange(T).repeat(E).float()
+    episode = torch.arange(E).repeat_interleave(T).float()
     episodes = TensorDict(
         {
-            "observation": torch.randn(E * T, 10),
+            "observation": torch.stack([t, episode, *torch.randn(8, E * T)], -1),
             "desired_goal": torch.full((E * T, 3), -100.0),
-            ("next", "achieved_goal"): achieved + torch.tensor([1.0, 0, 0]),
+            # the achieved goal after step t of episode e: (t + 1, e, 0)
+            ("next", "achieved_goal"): torch.stack([t + 1, episode, torch.zeros(E * T)], -1),
             ("next", "done"): (t == T - 1).unsqueeze(-1),
         },
         [E * T],
     )
-    obs_normalizer = utils.RunningNormalizer(10)
 
     class Recorder:
         def update(self, x):
-            self.goals = x
+            self.seen = x
 
-    goals = Recorder()
+    observations, goals = Recorder(), Recorder()
     torch.manual_seed(0)
-    utils.update_normalizers((obs_normalizer, goals), episodes, cfg)
-    real = (goals.goals[:, 0] == -100).float().mean()
-    assert abs(real - 0.2) < 0.03
-    assert obs_normalizer.count == 1 + E * T
-    # relabeled goals are achieved goals 1..T of the same episode: x in [1, 50]
-    x = goals.goals[goals.goals[:, 0] != -100, 0]
-    assert x.min() >= 1 and x.max() <= T
+    utils.update_normalizers((observations, goals), episodes, cfg)
+    obs, goal = observations.seen, goals.seen
+    assert obs.shape == (E * T, 10) and goal.shape == (E * T, 3)
+    real = goal[:, 0] == -100
+    assert abs(real.float().mean() - 0.2) < 0.03
+    step, same_episode = obs[~real, 0], goal[~real, 1] == obs[~real, 1]
+    assert same_episode.all()
+    assert ((goal[~real, 0] >= step + 1) & (goal[~real, 0] <= T)).all()  # after its own step
+    assert (goal[~real, 0] == step + 1).any() and (goal[~real, 0] == T).any()  # both ends
 
 
 def test_every_preset_composes_and_matches_the_energy_preset(utils):
@@ -568,12 +569,31 @@ def test_running_normalizer_matches_the_baselines_normalizer():
     assert not list(norm.parameters())
 
 
-def test_energy_td_correlation_is_logged_on_request(tmp_path):
-    """``analysis.energy_td_every=1`` logs the paper's Fig. 5 statistic every epoch, in [-1, 1]."""
+def test_energy_td_correlation_is_logged_on_request(tmp_path, utils):
+    """``analysis.energy_td_every=1`` logs the paper's Fig. 5 statistic every epoch; the last
+    value is that of the checkpoint's learner and buffer, recomputed here."""
+    from torchrl_ebp.analysis import energy_td_correlation
+
     run_dir = tmp_path / "run"
     every = "analysis.energy_td_every=1"
     out = run("env=fetch_reach", "epochs=2", *TINY, every, f"run_dir={run_dir}")
     assert out.returncode == 0, out.stderr[-3000:]
     logged = scalar(run_dir, "analysis/energy_td_r")
     assert [step for step, _ in logged] == [s for s, _ in scalar(run_dir, "test/success")]
-    assert all(-1.0 <= r <= 1.0 for _, r in logged), logged
+
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    env = utils.env_maker(cfg.env)()
+    actor, critic, _, _ = utils.make_agent(cfg, env, torch.device("cpu"))
+    loss, _ = utils.make_loss(cfg, actor, critic, utils.max_action(env))
+    env.close()
+    rb = utils.make_replay_buffer(cfg, utils.make_reward_fn(cfg.env))
+    utils.load_checkpoint(
+        run_dir, checkpoint(run_dir), loss, utils.make_optimizers(cfg, actor, critic), rb
+    )
+    draw = torch.Generator().manual_seed(cfg.seed + 1)  # the recipe's draw at epoch 2
+    again = energy_td_correlation(
+        rb, loss, max_trajectories=cfg.analysis.trajectories, generator=draw
+    )
+    assert again["trajectories"] == 12  # 2 epochs x 3 cycles x 2 episodes, all in the buffer
+    assert logged[-1][1] == pytest.approx(again["pearson_r"], abs=1e-6)
+    assert logged[0][1] != logged[-1][1]

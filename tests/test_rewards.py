@@ -1,4 +1,5 @@
 """The torch rewards equal gymnasium-robotics' own ``compute_reward`` on real states."""
+
 import functools
 
 import gymnasium as gym
@@ -20,8 +21,12 @@ from torchrl_ebp.rewards import (
 
 gym.register_envs(gymnasium_robotics)
 
-ROLLOUT_ENVS = ["FetchPush-v4", "HandManipulateBlock-v1", "HandManipulateEgg-v1",
-                "HandManipulatePenRotate-v1"]
+ROLLOUT_ENVS = [
+    "FetchPush-v4",
+    "HandManipulateBlock-v1",
+    "HandManipulateEgg-v1",
+    "HandManipulatePenRotate-v1",
+]
 STEPS = 300
 SHIFTS = (0, 1, 2, 5, 20)  # achieved goal of step i against that of step i + shift
 
@@ -114,9 +119,13 @@ def block_pairs():
 def test_every_hand_mode_equals_env(block_pairs, target_position, target_rotation, ignore_z):
     """Every mode the env accepts, set on a live env, against its compute_reward."""
     unwrapped, achieved, goal = block_pairs
-    settings = {"target_position": target_position, "target_rotation": target_rotation,
-                "ignore_z_target_rotation": ignore_z, "distance_threshold": 0.02,
-                "rotation_threshold": 0.2}
+    settings = {
+        "target_position": target_position,
+        "target_rotation": target_rotation,
+        "ignore_z_target_rotation": ignore_z,
+        "distance_threshold": 0.02,
+        "rotation_threshold": 0.2,
+    }
     saved = {key: getattr(unwrapped, key) for key in settings}
     try:
         for key, value in settings.items():
@@ -130,8 +139,9 @@ def test_every_hand_mode_equals_env(block_pairs, target_position, target_rotatio
     np.testing.assert_array_equal(reward.numpy(), expected)
 
 
-@pytest.mark.parametrize("task", [*HAND_TASKS, "FetchReach", "FetchPush", "FetchSlide",
-                                  "FetchPickAndPlace"])
+@pytest.mark.parametrize(
+    "task", [*HAND_TASKS, "FetchReach", "FetchPush", "FetchSlide", "FetchPickAndPlace"]
+)
 def test_id_mapping_matches_registered_env(task):
     env_id = f"{task}-{'v4' if task.startswith('Fetch') else 'v1'}"
     env = gym.make(env_id)
@@ -146,7 +156,8 @@ def test_id_mapping_matches_registered_env(task):
 
 def test_touch_sensor_ids_share_the_reward():
     assert reward_fn_for_id("HandManipulatePenRotate_BooleanTouchSensors-v1") == reward_fn_for_id(
-        "HandManipulatePenRotate-v1")
+        "HandManipulatePenRotate-v1"
+    )
     env = gym.make("HandManipulateEgg_ContinuousTouchSensors-v1")
     assert reward_fn_for_env(env) == reward_fn_for_id("HandManipulateEgg-v1")
     env.close()
@@ -166,8 +177,12 @@ def test_reads_torchrl_envs():
 def test_threshold_boundaries_follow_gymnasium_robotics():
     """Fetch: a distance equal to the threshold succeeds (>); Hand: it fails (<)."""
     zero = torch.zeros(1, 3, dtype=torch.float64)
-    assert fetch_reward(zero, zero + torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64),
-                        distance_threshold=0.5).item() == 0.0
+    assert (
+        fetch_reward(
+            zero, zero + torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64), distance_threshold=0.5
+        ).item()
+        == 0.0
+    )
     identity = torch.tensor([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
     moved = identity.clone()
     moved[0, 0] = 0.5
@@ -203,3 +218,12 @@ def test_bad_input_raises():
         reward_fn_for_env(gym.make("FetchReachDense-v4"))
     with pytest.raises(TypeError, match="neither a Fetch nor a ShadowHand"):
         reward_fn_for_env(gym.make("HandReach-v3"))
+
+
+def test_fetch_reward_default_threshold_is_five_centimetres():
+    """With its defaults: 0.049 m from the goal succeeds (0), 0.051 m fails (-1), along a
+    diagonal so every coordinate counts."""
+    direction = torch.tensor([2.0, -1.0, 2.0], dtype=torch.float64) / 3.0  # unit length
+    goal = torch.tensor([[1.3, 0.7, 0.42]], dtype=torch.float64)
+    near, far = goal + 0.049 * direction, goal + 0.051 * direction
+    assert fetch_reward(torch.cat([near, far]), goal.expand(2, 3)).tolist() == [0.0, -1.0]

@@ -251,9 +251,7 @@ def _sampleable(sampler):
 )
 @given(
     capacity=st.integers(4, 40),
-    episodes=st.lists(
-        st.lists(st.integers(1, 9), min_size=1, max_size=10), min_size=1, max_size=3
-    ),
+    episodes=st.lists(st.lists(st.integers(1, 9), min_size=1, max_size=10), min_size=1, max_size=3),
     chunks=st.lists(st.integers(1, 50), min_size=1, max_size=10),
     sample_every=st.integers(1, 6),
     keyed=st.booleans(),
@@ -364,9 +362,7 @@ def test_incomplete_trajectories(make_frames, reward_fn):
 @pytest.mark.parametrize("arm", ["ebp", "per"])
 def test_stock_buffers_and_storages(make_frames, reward_fn, buffer, storage, arm, tmp_path):
     make_storage = (
-        storage
-        if storage is not LazyMemmapStorage
-        else lambda n: storage(n, scratch_dir=tmp_path)
+        storage if storage is not LazyMemmapStorage else lambda n: storage(n, scratch_dir=tmp_path)
     )
     if arm == "ebp":
         sampler = EnergyPrioritizedSampler(reward_fn)
@@ -602,3 +598,41 @@ def test_cuda_storage(make_frames, reward_fn, arm, storage):
     batch = rb.sample(128)
     assert batch.device.type == "cuda" and batch["index"].device.type == "cuda"
     _check_batch(rb, batch.cpu())
+
+
+def test_per_weights_and_draws_follow_the_updated_priorities(make_frames, reward_fn):
+    """Priorities |δ| = 3 for every step of trajectory 0 and 0.75 for trajectory 1, α = 0.5,
+    β = 0.5: p = (|δ| + eps)^α gives p_0 / p_1 = 2, so P(trajectory 0) = 2/3 and the weights
+    (p / p_min)^-β are 2^-0.5 = 0.7071 for its steps and 1 for the others."""
+    eps = 1e-6
+    sampler = HERPrioritizedSampler(reward_fn, max_capacity=20, alpha=0.5, beta=0.5, eps=eps)
+    rb = _rb(sampler, 20)
+    rb.extend(make_frames([[4, 4]]))  # ids 0 (slots 0-3) and 1 (slots 4-7)
+    rb.update_priority(torch.arange(8), torch.tensor([3.0] * 4 + [0.75] * 4))
+    batch = rb.sample(6000)
+    traj = _traj(batch)
+    share = (traj == 0).double().mean().item()
+    assert abs(share - 2 / 3) < 5 * math.sqrt(2 / 9 / 6000), share
+    ratio = ((3.0 + eps) / (0.75 + eps)) ** 0.5
+    expected = torch.where(traj == 0, ratio**-0.5, 1.0).float()
+    torch.testing.assert_close(batch["priority_weight"], expected)
+    assert ratio**-0.5 == pytest.approx(2**-0.5, rel=1e-6)
+
+
+def _sampleable_trajectories(rb) -> set[int]:
+    """Trajectory ids (from the frames' provenance) of every slot of every sampleable record."""
+    index = rb.sampler.trajectory_index
+    slots = index.slots_of(index.sampleable())
+    return set(rb.storage.get(slots)["achieved_goal"][:, 0].long().tolist())
+
+
+def test_an_extend_that_laps_the_buffer_keeps_every_intact_trajectory(make_frames, reward_fn):
+    """Capacity 12, done flags only, episodes of 7, 4 and 7 frames in one extend of 18: the
+    last 12 frames land (the last step of episode 0, then 1 and 2 whole), so exactly {1, 2}
+    can be sampled, each with its own length."""
+    rb = _rb(EnergyPrioritizedSampler(reward_fn, prioritize=False), capacity=12)
+    rb.extend(make_frames([[7, 4, 7]]).exclude(("collector", "traj_ids")))
+    assert _sampleable_trajectories(rb) == {1, 2}
+    index = rb.sampler.trajectory_index
+    assert sorted(index.length[index.sampleable()].tolist()) == [4, 7]
+    assert set(_traj(rb.sample(500)).tolist()) == {1, 2}

@@ -56,9 +56,10 @@ def test_reads_equal_the_stock_storage(full):
         for key in expected.keys(True, True):
             assert got[key].dtype == expected[key].dtype and got[key].shape == expected[key].shape
     # a copy: writing into a read batch leaves the storage alone
+    before = fast.get(torch.tensor([0]))["observation"].clone()
     batch = fast.get(torch.tensor([0, 1]))
     batch["observation"].fill_(-5)
-    assert (fast.get(torch.tensor([0]))["observation"] >= 0).all()
+    assert torch.equal(fast.get(torch.tensor([0]))["observation"], before)
 
 
 def test_out_of_range_raises_like_the_stock_storage():
@@ -101,7 +102,9 @@ def test_in_a_replay_buffer_with_the_samplers(make_frames, reward_fn, tmp_path):
     assert (other.sample() == a).all()
     plain = TensorDictReplayBuffer(storage=IndexSelectStorage(8), sampler=RandomSampler())
     plain.extend(frames[:8])
-    assert (plain.sample(4)["step"] >= 0).all()
+    drawn = plain.sample(64)  # the rows at the drawn slots, every field from the same row
+    assert torch.equal(drawn["step"], frames["step"][drawn["index"]])
+    assert torch.equal(drawn["achieved_goal"], frames["achieved_goal"][drawn["index"]])
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
