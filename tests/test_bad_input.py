@@ -256,7 +256,10 @@ class RingModel:
 
     A trajectory is sampleable when all its steps are in the ring and none of them came with a
     refused write (the storage holds a refused write's rows, the sampler must never draw them
-    nor take the rest of their trajectory for a whole one).
+    nor take the rest of their trajectory for a whole one). A write larger than the ring keeps
+    its last ``capacity`` rows: the trajectory of the first of them may have lost its start
+    there (done flags cannot tell), so it is not sampleable; such a write refused also gives up
+    every trajectory that was unfinished before it.
     """
 
     def __init__(self, capacity: int):
@@ -264,13 +267,23 @@ class RingModel:
         self.slots: dict[int, tuple[int, int]] = {}  # slot -> (traj, t)
         self.length: dict[int, int] = {}
         self.poisoned: set[int] = set()
+        self.unfinished: set[int] = set()
 
     def write(self, traj, step, length, refused: bool) -> None:
+        oversized = len(traj) > self.capacity
+        if oversized:
+            self.poisoned.add(traj[-self.capacity])
+            if refused:
+                self.poisoned |= self.unfinished
         for k, (i, t, T) in enumerate(zip(traj, step, length, strict=True)):
             self.slots[(self.cursor + k) % self.capacity] = (i, t)
             self.length[i] = T
             if refused:
                 self.poisoned.add(i)
+            if t == T - 1:
+                self.unfinished.discard(i)
+            else:
+                self.unfinished.add(i)
         self.cursor = (self.cursor + len(traj)) % self.capacity
 
     def sampleable(self) -> set[int]:
@@ -284,21 +297,22 @@ class RingModel:
 
 @st.composite
 def scenarios(draw):
-    envs = draw(st.integers(1, 3))
+    keyed = draw(st.booleans())  # trajectory ids, or done flags only (one env's stream)
+    envs = draw(st.integers(1, 3)) if keyed else 1
     episodes = [draw(st.lists(st.integers(1, 6), min_size=1, max_size=6)) for _ in range(envs)]
     capacity = draw(st.integers(8, 40))
     ops = draw(
         st.lists(
             st.tuples(
                 st.sampled_from(["extend", "extend", "sample", "priority"]),
-                st.integers(1, 16),  # extend: frames (at most the capacity); sample: B
+                st.integers(1, 48),  # extend: frames; sample: B
                 st.sampled_from([None, None, math.nan, math.inf, -1.0]),  # injection
             ),
             min_size=1,
             max_size=25,
         )
     )
-    return episodes, capacity, ops
+    return keyed, episodes, capacity, ops
 
 
 def _check_batch(batch, model: RingModel, sampleable: set[int]) -> None:
@@ -323,8 +337,10 @@ def _check_batch(batch, model: RingModel, sampleable: set[int]) -> None:
 def test_random_write_sample_update_sequences_keep_every_guarantee(
     make_frames, reward_fn, scenario, kind, storage
 ):
-    episodes, capacity, ops = scenario
+    keyed, episodes, capacity, ops = scenario
     frames = make_frames(episodes)
+    if not keyed:
+        frames = frames.exclude(("collector", "traj_ids"))
     if kind == "per":
         sampler = HERPrioritizedSampler(reward_fn, max_capacity=capacity, alpha=0.6, beta=0.4)
     else:
@@ -333,7 +349,9 @@ def test_random_write_sample_update_sequences_keep_every_guarantee(
     model, position, last = RingModel(capacity), 0, None
     for op, size, injection in ops:
         if op == "extend" and position < frames.shape[0]:
-            chunk = frames[position : position + min(size, capacity)].clone()
+            # with ids an extend larger than the buffer is refused by design: at most N there
+            chunk = frames[position : position + (size if not keyed else min(size, capacity))]
+            chunk = chunk.clone()
             position += chunk.shape[0]
             refused = injection is not None and kind == "ebp"  # only EBP reads the energy
             if refused:
@@ -342,17 +360,17 @@ def test_random_write_sample_update_sequences_keep_every_guarantee(
                     rb.extend(chunk)
             else:
                 rb.extend(chunk)
-            model.write(
-                chunk["collector", "traj_ids"].tolist(),
-                chunk["step"].tolist(),
-                chunk["length"].tolist(),
-                refused,
-            )
+            traj = chunk["achieved_goal"][:, 0].long().tolist()  # the frames' provenance
+            model.write(traj, chunk["step"].tolist(), chunk["length"].tolist(), refused)
         elif op == "sample":
             sampleable = model.sampleable()
             index = rb.sampler.trajectory_index
             if index is not None:  # every whole trajectory is sampleable, nothing else
-                assert set(index.key[index.sampleable()].tolist()) == sampleable
+                slots = index.slots_of(index.sampleable())
+                stored = rb.storage.get(slots)["achieved_goal"][:, 0].long()
+                assert set(stored.tolist()) == sampleable
+                lengths = index.length[index.sampleable()].tolist()
+                assert sorted(lengths) == sorted(model.length[i] for i in sampleable)
             if not sampleable:
                 with pytest.raises(RuntimeError, match="empty replay buffer|no complete traj"):
                     rb.sample(size)

@@ -255,13 +255,15 @@ class _Hindsight:
         self._pending_mask.index_fill_(0, slots, False)
         self._apply(self._write(slots, done, key, energy))
 
-    def _refuse(self, table: TensorDictBase, slots: torch.Tensor) -> None:
+    def _refuse(self, table: TensorDictBase, slots: torch.Tensor, lost_prefix=False) -> None:
         """Records a write the sampler refused: the storage holds its rows, none may be drawn.
 
         When their done flags and ids can be read, the rows are recorded and then marked
         overwritten: their trajectories are never sampleable, and one still unfinished keeps
         absorbing its later steps (so its tail is never taken for a whole trajectory), while
-        other envs' trajectories are untouched. Otherwise every open trajectory is given up.
+        other envs' trajectories are untouched. Otherwise, or when the write overwrote its own
+        first rows (``lost_prefix``: steps of any open trajectory may be among them), every open
+        trajectory is given up too.
         """
         self._flush()
         index = self._index
@@ -270,9 +272,11 @@ class _Hindsight:
         except Exception:  # no done flags or ids: no open trajectory can be trusted
             self._apply(WriteResult(slots[:0], index.abandon(slots)))
             return
-        written = self._write(slots, done, key, None)
-        removed = torch.cat((written.removed, index.invalidate(slots)))
-        self._apply(WriteResult(written.completed[:0], removed))
+        written = self._write(slots, done, key, None, lost_prefix=lost_prefix)
+        removed = [written.removed, index.invalidate(slots)]
+        if lost_prefix:
+            removed.append(index.abandon(slots[:0]))
+        self._apply(WriteResult(written.completed[:0], torch.cat(removed)))
 
     def _read_rows(self, table: TensorDictBase, slots: torch.Tensor, *, check: bool = True):
         """``(done, key, energy)`` of the rows written at ``slots`` ``[n]``, as stored (``key``,
@@ -332,7 +336,7 @@ class _Hindsight:
                 )
             rows = self._read_rows(table, slots)
         except Exception:
-            self._apply(WriteResult(slots[:0], traj_index.abandon(slots)))
+            self._refuse(table, slots, lost_prefix=True)
             raise
         return self._write(slots, *rows, lost_prefix=True)
 
