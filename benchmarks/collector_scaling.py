@@ -38,7 +38,7 @@ import torch  # noqa: E402
 import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before torchrl)
 import workers  # noqa: E402  (recipes/workers.py)
 from hydra import compose, initialize_config_dir  # noqa: E402
-from machine import machine_info  # noqa: E402
+from machine import machine_info, output_dir  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.envs import ParallelEnv  # noqa: E402
 from torchrl.envs.utils import ExplorationType  # noqa: E402
@@ -129,8 +129,10 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="tiny CI size")
     parser.add_argument("--cycles", type=int, help="timed cycles per setup")
     parser.add_argument("--no-ray", action="store_true", help="skip the Ray setups")
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="default: benchmarks/results; with --quick a temporary folder")
     args = parser.parse_args()
+    args.out = output_dir(args.out, args.quick, "collector_scaling")
     sched = dict(QUICK if args.quick else FULL)
     if args.cycles:
         sched["cycles"] = args.cycles

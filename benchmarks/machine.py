@@ -8,6 +8,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import torch
@@ -70,3 +71,20 @@ def machine_info() -> dict:
         "load_avg": list(os.getloadavg()),
         "command": " ".join(["python", *sys.argv]),
     }
+
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"  # the committed results
+
+
+def output_dir(out: Path | None, quick: bool, name: str) -> Path:
+    """Where a benchmark writes: ``out``, else a new temporary folder for ``--quick`` runs and
+    ``benchmarks/results`` for full ones. A quick run never writes over the committed results:
+    ``--quick --out benchmarks/results`` is refused."""
+    if out is None:
+        return Path(tempfile.mkdtemp(prefix=f"{name}_quick_")) if quick else RESULTS_DIR
+    if quick and Path(out).resolve() == RESULTS_DIR:
+        raise SystemExit(
+            f"--quick --out {out}: quick runs do not write over the committed results; pass "
+            "another --out, or none for a temporary folder."
+        )
+    return Path(out)

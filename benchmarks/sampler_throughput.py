@@ -9,7 +9,7 @@ Usage::
 Systems, all measured in one process:
 
 - ``ebp_her``      this project: ``EnergyPrioritizedSampler`` (EBP + future HER, k = 4) in a stock
-                   ``TensorDictReplayBuffer`` on the project's ``IndexSelectStorage`` (as the recipe)
+                   ``TensorDictReplayBuffer`` on the project's ``IndexSelectStorage`` (recipe's)
 - ``uniform_her``  this project: the same sampler with ``prioritize=False`` (uniform HER)
 - ``ebp_her_stock`` ``ebp_her`` on the stock ``LazyTensorStorage``: what the storage buys
 - ``tdrb_random``  ``TensorDictReplayBuffer`` + ``RandomSampler`` on ``LazyTensorStorage``: no HER,
@@ -56,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from machine import machine_info
+from machine import machine_info, output_dir
 from tensordict import TensorDict
 from torchrl.data import (
     HERReplayBuffer,
@@ -89,7 +89,6 @@ LABELS = {
     "gather_floor": "gather floor (8 fields)",
 }
 PROJECT_SYSTEMS = ("ebp_her", "uniform_her")
-RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
 class SystemUnavailable(Exception):
@@ -696,9 +695,11 @@ def parse_args(argv=None):
                              "small shared machine the thread pool's wake-ups make sample times "
                              "of a few hundred rows jump from 0.2 ms to 5-50 ms at random")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=RESULTS_DIR,
-                        help="folder for sampler_throughput.json and .png")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for sampler_throughput.json and .png (default: "
+                             "benchmarks/results; with --quick a temporary folder)")
     args = parser.parse_args(argv)
+    args.out = output_dir(args.out, args.quick, "sampler_throughput")
     if args.quick:
         args.sizes, args.batch_sizes, args.min_time = [2000], [64, 256], 0.005
     args.sizes = [int(n) for n in args.sizes]

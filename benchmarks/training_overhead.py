@@ -59,7 +59,7 @@ import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before t
 import workers  # noqa: E402  (recipes/workers.py)
 from bare_ddpg_her import BareDDPGHER  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
-from machine import machine_info  # noqa: E402
+from machine import machine_info, output_dir  # noqa: E402
 
 ARMS = ("uniform", "ebp", "per")
 PHASES = ("collect", "sample", "update")
@@ -658,12 +658,7 @@ def main(argv=None) -> None:
             sched[key] = getattr(args, key)
     if sched["threads"] != "auto":
         sched["threads"] = int(sched["threads"])
-    if args.out is None:
-        args.out = (
-            Path(tempfile.mkdtemp(prefix="training_overhead_quick_"))
-            if args.quick
-            else ROOT / "benchmarks" / "results"
-        )
+    args.out = output_dir(args.out, args.quick, "training_overhead")
     torch.set_num_threads(recipe.resolve_threads(sched["threads"]))
     load_before = list(os.getloadavg())
     start = time.perf_counter()

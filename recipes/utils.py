@@ -18,7 +18,10 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
-# first: it checks MuJoCo before torchrl imports it (an install or GL problem gets a hint)
+import quiet  # noqa: F401  (first: silences gymnasium-robotics' and TorchRL's start-up lines)
+
+# isort: split
+# then: it checks MuJoCo before torchrl imports it (an install or GL problem gets a hint)
 from torchrl_ebp.envs import UnknownEnvError, make_goal_env
 
 # isort: split

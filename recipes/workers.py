@@ -121,6 +121,7 @@ def make_collector(
         [make] * workers,
         policy,
         cat_results=-1,
+        use_buffers=True,  # TorchRL's default for cat_results=-1, said (else it warns each batch)
         num_threads=resolve_threads(cfg.threads),  # of this process; each worker gets one
         weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
         **local,

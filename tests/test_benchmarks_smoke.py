@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "sampler_throughput.py"
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks" / "sampler_throughput.py"
 SYSTEMS = {
     "ebp_her",
     "uniform_her",
@@ -157,3 +158,18 @@ def test_collector_scaling_quick_writes_its_schema(tmp_path):
             continue
         assert record["env_steps_per_s"] > 0 and record["ratio_to_local_1"] > 0
         assert record["env_steps_per_cycle"] == record["workers"] * 50  # 1 FetchReach episode
+
+
+def test_quick_runs_never_write_over_the_committed_results():
+    """--quick without --out writes to a new temporary folder; --quick --out benchmarks/results
+    is refused; a full run defaults to benchmarks/results."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import machine
+
+    committed = ROOT / "benchmarks" / "results"
+    quick = machine.output_dir(None, True, "sampler_throughput")
+    assert quick.is_dir() and quick.resolve() != committed and not any(quick.iterdir())
+    with pytest.raises(SystemExit, match="do not write over the committed results"):
+        machine.output_dir(committed, True, "sampler_throughput")
+    assert machine.output_dir(None, False, "sampler_throughput") == committed
+    assert machine.output_dir(Path("/tmp/x"), True, "sampler_throughput") == Path("/tmp/x")
