@@ -151,17 +151,70 @@ def test_differentiable():
 @pytest.mark.parametrize(
     "ag, kwargs, match",
     [
-        (torch.zeros(5, 2), {}, "pos"),
-        (torch.zeros(5, 6), {"quat": slice(3, 7)}, "quat"),
-        (torch.zeros(1, 3), {}, "at least 2 goal states"),
+        (
+            torch.zeros(5, 2),
+            {},
+            r"pos=slice\(0, 3, None\) does not fit an achieved goal of last "
+            "dim 2",
+        ),
+        (torch.zeros(5, 6), {"quat": slice(3, 7)}, r"quat=slice\(3, 7, None\) does not fit"),
+        (
+            torch.zeros(1, 3),
+            {},
+            r"achieved_goal must be \[\.\.\., T\+1, D\] with at least 2 goal "
+            r"states \(T >= 1\), got shape \(1, 3\)",
+        ),
         (torch.zeros(3), {}, "at least 2 goal states"),
-        (torch.tensor([[0.0, 0, 0], [0, float("nan"), 0]]), {}, "non-finite"),
-        (torch.tensor([[0.0, 0, 0], [0, float("inf"), 0]]), {}, "non-finite"),
-        (torch.zeros(5, 3), {"clip_max": -1.0}, "clip_max"),
-        (torch.zeros(5, 3), {"dt": 0.0}, "dt"),
-        (torch.zeros(5, 3), {"dt": -0.04}, "dt"),
-        (torch.zeros(5, 7), {"quat": slice(3, 6)}, "quat"),
-        (torch.zeros(5, 7), {"pos": slice(0, 2)}, "pos"),
+        (
+            torch.tensor([[0.0, 0, 0], [0, float("nan"), 0]]),
+            {},
+            r"^achieved_goal contains non-finite values \(NaN or inf\)",
+        ),
+        (torch.tensor([[0.0, 0, 0], [0, float("inf"), 0]]), {}, "^achieved_goal contains non-fin"),
+        (torch.zeros(5, 3), {"clip_max": -1.0}, "clip_max must be None or a finite value >= 0"),
+        (torch.zeros(5, 3), {"dt": 0.0}, "dt must be a finite time step > 0"),
+        (torch.zeros(5, 3), {"dt": -0.04}, "dt must be a finite time step > 0"),
+        (
+            torch.zeros(5, 7),
+            {"quat": slice(3, 6)},
+            r"quat=slice\(3, 6, None\) selects 3 entries of the achieved goal; expected 4 \(a "
+            r"quaternion w, x, y, z\)",
+        ),
+        (
+            torch.zeros(5, 7),
+            {"pos": slice(1, 3)},
+            r"pos=slice\(1, 3, None\) selects 2 entries of the achieved goal; expected 3 \(x, y, "
+            r"z\)",
+        ),
+        (
+            torch.zeros(5, 7),
+            {"pos": (0, 3, 1)},
+            r"pos must be a slice, a \(start, stop\) pair or "
+            r"None, got \(0, 3, 1\)",
+        ),
+        (
+            torch.zeros(5, 7),
+            {"pos": (3, 3)},
+            r"pos=slice\(3, 3, None\) must have int bounds 0 <= "
+            "start < stop",
+        ),
+        (torch.zeros(5, 7), {"pos": (1.0, 4)}, "must have int bounds"),
+        (torch.zeros(5, 7), {"pos": slice(0, 6, 2)}, r"pos=slice\(0, 6, 2\) must be contiguous"),
+        (torch.zeros(5, 7), {"pos": None}, r"pos must select the \(x, y, z\) position"),
+        (torch.zeros(5, 7), {"quat": (3, 7, 9)}, "quat must be a slice"),
+        (torch.zeros(5, 3), {"mass": 0.0}, r"mass must be a finite mass > 0 \(the paper uses 1\)"),
+        (
+            torch.zeros(5, 3),
+            {"inertia": "abc"},
+            r"inertia must be \(I_x, I_y, I_z\), three finite "
+            "values >= 0, got 'abc'",
+        ),
+        (
+            torch.zeros(5, 3),
+            {"weights": 5.0},
+            r"weights must be \(potential, kinetic, rotational\)",
+        ),
+        (torch.zeros(5, 3), {"gravity": torch.zeros(2)}, "gravity must be a finite value >= 0"),
     ],
 )
 def test_bad_input_raises_value_error_naming_the_argument(ag, kwargs, match):
@@ -169,16 +222,19 @@ def test_bad_input_raises_value_error_naming_the_argument(ag, kwargs, match):
         transition_energy(ag, **kwargs)
 
 
+NON_FINITE = r"^the achieved goal contains non-finite values \(NaN or inf\) where energy is read\.$"
+
+
 def test_energy_step_rejects_non_finite_goals():
     params = check_energy_params(3)
     ok, bad = torch.zeros(3), torch.tensor([0.0, float("nan"), 0.0])
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(ValueError, match=NON_FINITE):
         energy_step(ok, bad, torch.zeros(1), **params)
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(ValueError, match=NON_FINITE):
         energy_step(ok, torch.tensor([float("inf"), 0.0, 0.0]), torch.zeros(1), **params)
     batch_ok, batch_bad = torch.zeros(4, 3), torch.zeros(4, 3)
     batch_bad[2, 2] = float("nan")  # only the height of one env
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(ValueError, match=NON_FINITE):
         energy_step(batch_ok, batch_bad, torch.zeros(4, 1), **params)
 
 
@@ -254,3 +310,79 @@ def test_every_constant_enters_its_own_term():
     e0, motion = energy_step(goals[0], goals[1], torch.zeros(1, dtype=torch.float64), **checked)
     e1, _ = energy_step(goals[1], goals[2], motion, **checked)
     torch.testing.assert_close(torch.cat([e0, e1]), energy)
+
+
+def test_the_defaults_are_the_papers_constants():
+    """dt = 0.04, g = 9.81, m = 1, weights 1, no clip, angles wrapped: a lift by 0.1 m in one
+    step, at rest before, gains m g 0.1 + m 0.1^2 / (2 dt^2) = 0.981 + 3.125; a yaw from 3.1 to
+    -3.1 rad is a turn of 2π - 6.2 = 0.0832 rad once wrapped."""
+    lift = positions([0.4, 0.5])
+    assert transition_energy(lift).item() == pytest.approx(0.981 + 3.125, rel=1e-12)
+    explicit = dict(dt=0.04, gravity=9.81, mass=1.0, weights=(1.0, 1.0, 1.0))
+    torch.testing.assert_close(transition_energy(lift), transition_energy(lift, **explicit))
+    turn = torch.cat(
+        [torch.zeros(2, 3, dtype=torch.float64), spin_about_z(-6.2, 1, start=3.1)[:, 3:]], -1
+    )
+    expected = (2 * math.pi - 6.2) ** 2 / (2 * 0.04**2)
+    assert transition_energy(turn, quat=slice(3, 7)).item() == pytest.approx(expected, rel=1e-9)
+
+
+def test_zero_weights_and_tensor_constants_are_accepted():
+    """A zero weight switches its term off (0 is allowed, unlike a zero mass); one-element
+    tensors and NumPy-free floats give the same numbers."""
+    lift = positions([0.4, 0.5])
+    potential_only = transition_energy(lift, weights=(1.0, 0.0, 0.0))
+    assert potential_only.item() == pytest.approx(0.981, rel=1e-12)
+    same = transition_energy(
+        lift,
+        gravity=torch.tensor(9.81),
+        mass=torch.tensor([1.0]),
+        inertia=torch.ones(3),
+        weights=torch.tensor([1.0, 0.0, 0.0]),
+    )
+    torch.testing.assert_close(same, potential_only)
+
+
+def test_asin_argument_is_clamped_below_too():
+    half = math.sqrt(0.5)
+    euler = quaternion_to_euler(torch.tensor([half, 0.0, -(half + 1e-7), 0.0]))
+    assert torch.isfinite(euler).all() and euler[1].item() == pytest.approx(-math.pi / 2)
+
+
+def test_energy_step_batched_over_envs_with_rotation():
+    """Three envs streamed together ([3, 7] per step) give each env's own transition energies,
+    with shapes [3, 1]."""
+    torch.manual_seed(3)
+    ag = torch.rand(3, 6, 7, dtype=torch.float64)
+    kwargs = dict(quat=slice(3, 7), dt=DT, mass=1.5, inertia=(0.5, 1.0, 2.0))
+    params = check_energy_params(7, **kwargs)
+    motion, streamed = torch.zeros(3, 1, dtype=torch.float64), []
+    for t in range(5):
+        e, motion = energy_step(ag[:, t], ag[:, t + 1], motion, **params)
+        assert e.shape == motion.shape == (3, 1)
+        streamed.append(e)
+    torch.testing.assert_close(torch.cat(streamed, -1), transition_energy(ag, **kwargs))
+    assert trajectory_energy(ag, **kwargs).shape == (3,)
+    torch.testing.assert_close(
+        trajectory_energy(ag, **kwargs), transition_energy(ag, **kwargs).sum(-1)
+    )
+
+
+def test_check_energy_params_defaults_and_quaternion_shape_message():
+    assert check_energy_params(3) == dict(
+        pos=slice(0, 3),
+        quat=None,
+        dt=0.04,
+        gravity=9.81,
+        mass=1.0,
+        inertia=(1.0, 1.0, 1.0),
+        weights=(1.0, 1.0, 1.0),
+        clip_max=None,
+        wrap_angles=True,
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"expected q of shape \[\.\.\., 4\] \(w, x, y, z\), "
+        r"got \(2, 3\)\.$",
+    ):
+        quaternion_to_euler(torch.zeros(2, 3))
