@@ -153,7 +153,7 @@ def main(cfg: DictConfig) -> None:
                     progress.add(
                         loss_actor=loss["loss_actor"],
                         loss_critic=loss["loss_value"],
-                        action_l2=loss["loss_action_l2"],
+                        action_l2=loss["action_penalty"],
                         q_mean=loss["pred_value"].mean(),
                     )
 

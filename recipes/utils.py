@@ -505,7 +505,8 @@ class HERDDPGLoss(DDPGLoss):
        ``SoftUpdate`` averages parameters only, so unshared target buffers would keep their
        initial values for ever.
 
-    Output keys: those of ``DDPGLoss`` plus ``loss_action_l2`` (the penalty before its factor).
+    Output keys: those of ``DDPGLoss`` plus ``action_penalty`` (the penalty before its
+    factor; no ``loss_`` prefix: summing every ``loss_*`` key, TorchRL's idiom, counts it once).
     """
 
     def __init__(
@@ -553,7 +554,7 @@ class HERDDPGLoss(DDPGLoss):
             td = self.value_network(td)
         penalty = (action / self.max_action).pow(2).mean()
         loss = -td.get(self.tensor_keys.state_action_value).mean() + self.action_l2 * penalty
-        return loss, {"loss_action_l2": penalty.detach()}
+        return loss, {"action_penalty": penalty.detach()}
 
 
 def make_loss(cfg: DictConfig, actor, critic, max_action: float):

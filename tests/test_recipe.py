@@ -415,7 +415,10 @@ def test_actor_loss_adds_the_action_penalty(agent):
         q = critic(td)["state_action_value"]
         expected = -q.mean() + (td["action"] ** 2).mean()
     torch.testing.assert_close(out["loss_actor"].detach(), expected)
-    torch.testing.assert_close(out["loss_action_l2"], (td["action"] ** 2).mean())
+    torch.testing.assert_close(out["action_penalty"], (td["action"] ** 2).mean())
+    # TorchRL's idiom, the sum of every loss_* key, is the recipe's actor + critic loss
+    total = sum(value for key, value in out.items() if key.startswith("loss_"))
+    torch.testing.assert_close(total, out["loss_actor"] + out["loss_value"])
 
 
 def test_importance_weights_weight_the_critic_only(agent):

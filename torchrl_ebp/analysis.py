@@ -14,8 +14,7 @@ def pearson_r(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Pearson correlation of two ``[n]`` tensors (``n >= 2``); NaN if either is constant."""
     if x.shape != y.shape or x.ndim != 1 or x.numel() < 2:
         raise ValueError(f"pearson_r needs two [n] tensors, n >= 2; got {x.shape} and {y.shape}.")
-    x, y = x.double() - x.double().mean(), y.double() - y.double().mean()
-    return (x * y).sum() / (x.square().sum() * y.square().sum()).sqrt()
+    return torch.corrcoef(torch.stack((x.double(), y.double())))[0, 1]
 
 
 @torch.no_grad()

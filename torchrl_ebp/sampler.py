@@ -742,8 +742,10 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
     The paper's PER baseline. A transition enters the tree at the max priority seen so far
     once its trajectory is complete; slots of incomplete or overwritten trajectories have
     zero probability (and are skipped by :meth:`update_priority`). After each loss step call
-    ``rb.update_priority(batch["index"], td_error)`` (``rb.update_tensordict_priority(batch)``
-    with a ``TensorDictReplayBuffer``); anneal ``beta`` yourself (``sampler.beta = ...``).
+    ``rb.update_priority(batch["index"], abs_td_error)`` with ``|δ|``: TorchRL's ``DDPGLoss``
+    writes ``td_error`` = ``δ²``, so pass ``loss["td_error"].sqrt()`` (as the recipe does), not
+    ``rb.update_tensordict_priority(batch)``, which would read ``δ²``; anneal ``beta`` yourself
+    (``sampler.beta = ...``).
     ``info["priority_weight"]`` = ``(p_i / p_min)^-β``, the weight TorchRL losses read.
 
     Trajectory bookkeeping and relabel are those of :class:`EnergyPrioritizedSampler` (see it
