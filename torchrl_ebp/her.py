@@ -21,6 +21,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.utils import unravel_key
 
+from torchrl_ebp._compat import set_checked
 from torchrl_ebp.rewards import fetch_reward, hand_reward
 
 __all__ = [
@@ -203,12 +204,10 @@ def relabel(
         (reward_key, reward),
         (relabeled_key, mask),
     ):
-        if not fast:
-            batch.set(key, value)
-        elif isinstance(key, str):
-            batch._set_str(key, value, inplace=False, validated=True)
+        if fast:
+            set_checked(batch, key, value)
         else:
-            batch._set_tuple(key, value, inplace=False, validated=True)
+            batch.set(key, value)
     if locked:
         batch.lock_()
     return batch

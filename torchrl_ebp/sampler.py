@@ -57,6 +57,7 @@ from tensordict.utils import unravel_key
 from torchrl.data.replay_buffers.samplers import PrioritizedSampler, Sampler
 from torchrl.data.replay_buffers.storages import Storage, TensorStorage
 
+from torchrl_ebp._compat import leaf, storage_table
 from torchrl_ebp.her import (
     check_her_ratio,
     check_strategy,
@@ -91,7 +92,7 @@ class _Tables(NamedTuple):
 
 def _storage_table(storage: Storage) -> TensorDictBase:
     """The storage's ``[N]`` tensordict (views of its columns, nothing is copied)."""
-    table = getattr(storage, "_storage", None)
+    table = storage_table(storage)
     if not isinstance(storage, TensorStorage) or not is_tensor_collection(table):
         raise TypeError(
             "Hindsight samplers need a TensorStorage of tensordicts (LazyTensorStorage or "
@@ -107,8 +108,7 @@ def _storage_table(storage: Storage) -> TensorDictBase:
 
 
 def _column(table: TensorDictBase, key: NestedKey, hint: str) -> torch.Tensor:
-    # keys are unravelled (a str or a tuple of str): skip get()'s key parsing
-    column = table._get_tuple(key, None) if type(key) is tuple else table._get_str(key, None)
+    column = leaf(table, key)  # keys are unravelled
     if column is None:
         raise KeyError(f"{key!r} is not in the replay buffer's storage: {hint}.")
     return column

@@ -15,6 +15,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage
 
+from torchrl_ebp._compat import new_tensordict, plain_leaves, storage_is_full, storage_table
+
 __all__ = ["IndexSelectStorage"]
 
 
@@ -25,10 +27,13 @@ def gather_rows(table: TensorDictBase, index: torch.Tensor) -> TensorDict | None
     ``None`` when ``table`` holds anything else than plain tensors and TensorDicts (non-tensor
     data, memory-mapped or lazy-stacked leaves, dim names): the caller then reads it the stock way.
     """
-    if type(table) is not TensorDict or table._td_dim_names is not None:
+    if type(table) is not TensorDict:
+        return None
+    leaves, named = plain_leaves(table)
+    if named:
         return None
     out = {}
-    for key, value in table._tensordict.items():
+    for key, value in leaves:
         if type(value) is torch.Tensor:
             out[key] = value.index_select(0, index)
         else:
@@ -36,7 +41,7 @@ def gather_rows(table: TensorDictBase, index: torch.Tensor) -> TensorDict | None
             if value is None:
                 return None
             out[key] = value
-    return TensorDict._new_unsafe(out, batch_size=index.shape, device=table.device)
+    return new_tensordict(out, index.shape, table.device)
 
 
 class IndexSelectStorage(LazyTensorStorage):
@@ -53,7 +58,7 @@ class IndexSelectStorage(LazyTensorStorage):
     """
 
     def get(self, index):
-        table = self._storage
+        table = storage_table(self)
         if (
             type(index) is not torch.Tensor
             or index.ndim != 1
@@ -71,7 +76,7 @@ class IndexSelectStorage(LazyTensorStorage):
                 low, high = torch.aminmax(index)
                 if low < 0 or high >= len(self):
                     return super().get(index)
-        elif self._is_full:
+        elif storage_is_full(self):
             index = torch.where(index < 0, index + self.max_size, index)
         else:
             return super().get(index)
