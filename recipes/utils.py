@@ -43,7 +43,7 @@ from torchrl.objectives.value import TD0Estimator
 from torchrl_ebp.energy import check_energy_params
 from torchrl_ebp.her import goal_steps, uniforms
 from torchrl_ebp.normalizers import RunningNormalizer
-from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
+from torchrl_ebp.sampler import EnergyPrioritizedSampler, HindsightPERSampler
 from torchrl_ebp.storage import IndexSelectStorage
 from torchrl_ebp.trajectories import episode_starts
 from torchrl_ebp.transforms import TrajectoryEnergy
@@ -220,7 +220,7 @@ def make_replay_buffer(cfg: DictConfig, reward_fn: Callable) -> TensorDictReplay
     her = dict(reward_fn=reward_fn, strategy=cfg.her.strategy, her_ratio=cfg.her.ratio)
     name = cfg.sampler.name
     if name == "per":
-        sampler = HERPrioritizedSampler(
+        sampler = HindsightPERSampler(
             **her,
             max_capacity=cfg.buffer_size,
             alpha=cfg.sampler.alpha,

@@ -21,7 +21,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_ebp import (
     EnergyPrioritizedSampler,
-    HERPrioritizedSampler,
+    HindsightPERSampler,
     IndexSelectStorage,
     TrajectoryEnergy,
     transition_energy,
@@ -161,7 +161,7 @@ def test_huge_energies_and_a_huge_alpha_still_draw_by_energy(make_frames, reward
 def test_a_bad_batch_size_names_batch_size(make_frames, reward_fn, batch_size):
     for sampler in (
         EnergyPrioritizedSampler(reward_fn),
-        HERPrioritizedSampler(reward_fn, max_capacity=100),
+        HindsightPERSampler(reward_fn, max_capacity=100),
     ):
         rb = _rb(sampler)
         rb.extend(make_frames([[4, 4]]))
@@ -342,7 +342,7 @@ def test_random_write_sample_update_sequences_keep_every_guarantee(
     if not keyed:
         frames = frames.exclude(("collector", "traj_ids"))
     if kind == "per":
-        sampler = HERPrioritizedSampler(reward_fn, max_capacity=capacity, alpha=0.6, beta=0.4)
+        sampler = HindsightPERSampler(reward_fn, max_capacity=capacity, alpha=0.6, beta=0.4)
     else:
         sampler = EnergyPrioritizedSampler(reward_fn, prioritize=kind == "ebp")
     rb = _rb(sampler, capacity, storage, batch_size=None)

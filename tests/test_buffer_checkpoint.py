@@ -12,7 +12,7 @@ import pytest
 import torch
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_ebp import EnergyPrioritizedSampler, HERPrioritizedSampler, IndexSelectStorage
+from torchrl_ebp import EnergyPrioritizedSampler, HindsightPERSampler, IndexSelectStorage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 import buffer_checkpoint as bc  # noqa: E402
@@ -23,7 +23,7 @@ T = 5  # every episode is 5 frames; trajectory ids count episodes
 def buffer(capacity: int, sampler: str = "ebp", storage=IndexSelectStorage):
     her = dict(reward_fn=lambda ag, g: -(torch.linalg.norm(ag - g, dim=-1) > 0.05).float())
     if sampler == "per":
-        made = HERPrioritizedSampler(**her, max_capacity=capacity, alpha=0.6, beta=0.4)
+        made = HindsightPERSampler(**her, max_capacity=capacity, alpha=0.6, beta=0.4)
     else:
         made = EnergyPrioritizedSampler(**her)
     return TensorDictReplayBuffer(storage=storage(capacity), sampler=made, batch_size=8)

@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_ebp import EnergyPrioritizedSampler, HERPrioritizedSampler, her, rewards
+from torchrl_ebp import EnergyPrioritizedSampler, HindsightPERSampler, her, rewards
 
 
 def _draws(n, seed=0):
@@ -134,7 +134,7 @@ def _samplers(reward_fn, strategy, her_ratio=0.8):
     return [
         EnergyPrioritizedSampler(reward_fn, strategy, her_ratio),
         EnergyPrioritizedSampler(reward_fn, strategy, her_ratio, prioritize=False),
-        HERPrioritizedSampler(reward_fn, strategy, her_ratio, max_capacity=1000),
+        HindsightPERSampler(reward_fn, strategy, her_ratio, max_capacity=1000),
     ]
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -33,14 +34,19 @@ print(int(batch["her_relabeled"].shape == (8,)), batch["next", "reward"].shape)
 
 
 def test_the_wheel_installs_and_samples_without_the_recipes(tmp_path):
-    wheels, target = tmp_path / "dist", tmp_path / "site"
+    wheels, target, source = tmp_path / "dist", tmp_path / "site", tmp_path / "source"
+    source.mkdir()  # a copy: setuptools writes build/ and *.egg-info/ beside what it builds
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, source / name)
+    ignore = shutil.ignore_patterns("__pycache__")
+    shutil.copytree(ROOT / "torchrl_ebp", source / "torchrl_ebp", ignore=ignore)
     build = subprocess.run(
         [
             sys.executable,
             "-m",
             "pip",
             "wheel",
-            str(ROOT),
+            str(source),
             "--no-deps",
             "--no-build-isolation",
             "-w",

@@ -18,7 +18,7 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 
-from torchrl_ebp import EnergyPrioritizedSampler, HERPrioritizedSampler, IndexSelectStorage
+from torchrl_ebp import EnergyPrioritizedSampler, HindsightPERSampler, IndexSelectStorage
 
 EPISODES = [[5, 3, 7, 4], [4, 6, 2], [2, 8, 1, 3]]  # 3 envs, unequal lengths, interleaved
 
@@ -204,7 +204,7 @@ def test_buffer_handling(make_frames, reward_fn, capacity, episodes, chunks, key
     sampler = {
         "ebp": lambda: EnergyPrioritizedSampler(reward_fn),
         "uniform": lambda: EnergyPrioritizedSampler(reward_fn, prioritize=False),
-        "per": lambda: HERPrioritizedSampler(reward_fn, max_capacity=capacity),
+        "per": lambda: HindsightPERSampler(reward_fn, max_capacity=capacity),
     }[arm]()
     rb = _rb(sampler, capacity)
     position = 0
@@ -270,7 +270,7 @@ def test_writes_queued_between_samples(
         frames = frames.exclude(("collector", "traj_ids"))
     make = {
         "ebp": lambda: EnergyPrioritizedSampler(reward_fn),
-        "per": lambda: HERPrioritizedSampler(reward_fn, max_capacity=capacity),
+        "per": lambda: HindsightPERSampler(reward_fn, max_capacity=capacity),
     }[arm]
     queued, eager = make(), make()
     rb, reference = _rb(queued, capacity), _rb(eager, capacity)
@@ -367,7 +367,7 @@ def test_stock_buffers_and_storages(make_frames, reward_fn, buffer, storage, arm
     if arm == "ebp":
         sampler = EnergyPrioritizedSampler(reward_fn)
     else:
-        sampler = HERPrioritizedSampler(reward_fn, max_capacity=64)
+        sampler = HindsightPERSampler(reward_fn, max_capacity=64)
     rb = _rb(sampler, 64, storage=make_storage, buffer=buffer, batch_size=32)
     frames = make_frames(EPISODES)
     for start in range(0, frames.numel(), 7):
@@ -440,7 +440,7 @@ def _arms(reward_fn, capacity):
     return {
         "ebp": lambda: EnergyPrioritizedSampler(reward_fn, beta=0.4),
         "uniform": lambda: EnergyPrioritizedSampler(reward_fn, "random", prioritize=False),
-        "per": lambda: HERPrioritizedSampler(reward_fn, "episode", max_capacity=capacity),
+        "per": lambda: HindsightPERSampler(reward_fn, "episode", max_capacity=capacity),
     }
 
 
@@ -477,7 +477,7 @@ def test_round_trip(make_frames, reward_fn, arm, how, tmp_path):
 # ---- HER + PER ---------------------------------------------------------------------------------
 def test_per_priorities(make_frames, reward_fn):
     capacity = 30
-    sampler = HERPrioritizedSampler(reward_fn, max_capacity=capacity, alpha=1.0, beta=0.4)
+    sampler = HindsightPERSampler(reward_fn, max_capacity=capacity, alpha=1.0, beta=0.4)
     rb = _rb(sampler, capacity)
     frames = make_frames([[5, 5, 5, 5, 5, 5, 5, 5]])  # 40 frames, ids 0..7
     rb.extend(frames[:12])  # 0, 1 complete, 2 open
@@ -509,7 +509,7 @@ def test_per_priorities(make_frames, reward_fn):
 
 
 def test_per_tensordict_priority_update(make_frames, reward_fn):
-    rb = _rb(HERPrioritizedSampler(reward_fn, max_capacity=100), 100, batch_size=32)
+    rb = _rb(HindsightPERSampler(reward_fn, max_capacity=100), 100, batch_size=32)
     rb.extend(make_frames(EPISODES))
     batch = rb.sample()
     batch.set("td_error", torch.rand(32))
@@ -520,14 +520,14 @@ def test_per_tensordict_priority_update(make_frames, reward_fn):
 def test_per_refuses_a_tree_smaller_than_its_storage(make_frames, reward_fn):
     """max_capacity 10 under a 100-slot storage: refused at the first write, naming the fix,
     instead of sum-tree writes past slot 9 (a crash or heap corruption in TorchRL's C++ tree)."""
-    rb = _rb(HERPrioritizedSampler(reward_fn, max_capacity=10), 100)
+    rb = _rb(HindsightPERSampler(reward_fn, max_capacity=10), 100)
     with pytest.raises(ValueError, match=r"max_capacity=10\).*100 slots.*max_capacity=100"):
         rb.extend(make_frames([[5, 5, 5]]))
 
 
 @pytest.mark.parametrize("bad", [float("inf"), float("nan"), -1.0])
 def test_per_refuses_priorities_that_are_not_finite_and_nonnegative(make_frames, reward_fn, bad):
-    rb = _rb(HERPrioritizedSampler(reward_fn, max_capacity=100), 100, batch_size=32)
+    rb = _rb(HindsightPERSampler(reward_fn, max_capacity=100), 100, batch_size=32)
     rb.extend(make_frames([[5, 5, 5, 5]]))
     before = torch.bincount(rb.sample(4000)["index"], minlength=20)
     with pytest.raises(ValueError, match="1 of 3 priorities are inf, NaN or negative"):
@@ -544,7 +544,7 @@ def test_errors(make_frames, reward_fn):
     with pytest.raises(ValueError, match="her_ratio"):
         EnergyPrioritizedSampler(reward_fn, her_ratio=1.2)
     with pytest.raises(ValueError, match="Unknown HER strategy"):
-        HERPrioritizedSampler(reward_fn, "later", max_capacity=4)
+        HindsightPERSampler(reward_fn, "later", max_capacity=4)
     with pytest.raises(ValueError, match="alpha"):
         EnergyPrioritizedSampler(reward_fn, alpha=-1)
     with pytest.raises(TypeError, match="reward_fn"):
@@ -605,7 +605,7 @@ def test_per_weights_and_draws_follow_the_updated_priorities(make_frames, reward
     β = 0.5: p = (|δ| + eps)^α gives p_0 / p_1 = 2, so P(trajectory 0) = 2/3 and the weights
     (p / p_min)^-β are 2^-0.5 = 0.7071 for its steps and 1 for the others."""
     eps = 1e-6
-    sampler = HERPrioritizedSampler(reward_fn, max_capacity=20, alpha=0.5, beta=0.5, eps=eps)
+    sampler = HindsightPERSampler(reward_fn, max_capacity=20, alpha=0.5, beta=0.5, eps=eps)
     rb = _rb(sampler, 20)
     rb.extend(make_frames([[4, 4]]))  # ids 0 (slots 0-3) and 1 (slots 4-7)
     rb.update_priority(torch.arange(8), torch.tensor([3.0] * 4 + [0.75] * 4))
@@ -636,3 +636,14 @@ def test_an_extend_that_laps_the_buffer_keeps_every_intact_trajectory(make_frame
     index = rb.sampler.trajectory_index
     assert sorted(index.length[index.sampleable()].tolist()) == [4, 7]
     assert set(_traj(rb.sample(500)).tolist()) == {1, 2}
+
+
+def test_the_old_per_name_still_works_and_warns(make_frames, reward_fn):
+    from torchrl_ebp import HERPrioritizedSampler
+
+    with pytest.warns(DeprecationWarning, match="now HindsightPERSampler"):
+        old = HERPrioritizedSampler(reward_fn, max_capacity=40)
+    assert isinstance(old, HindsightPERSampler)
+    rb = _rb(old, 40)
+    rb.extend(make_frames([[5, 5]]))
+    assert rb.sample(8)["priority_weight"].shape == (8,)

@@ -6,7 +6,11 @@ from torchrl_ebp.envs import make_goal_env
 # isort: split
 from torchrl_ebp.energy import quaternion_to_euler, trajectory_energy, transition_energy
 from torchrl_ebp.presets import energy_preset
-from torchrl_ebp.sampler import EnergyPrioritizedSampler, HERPrioritizedSampler
+from torchrl_ebp.sampler import (
+    EnergyPrioritizedSampler,
+    HERPrioritizedSampler,
+    HindsightPERSampler,
+)
 from torchrl_ebp.storage import IndexSelectStorage
 from torchrl_ebp.transforms import TrajectoryEnergy
 
@@ -15,6 +19,7 @@ __version__ = "0.1.0"
 __all__ = [
     "EnergyPrioritizedSampler",
     "HERPrioritizedSampler",
+    "HindsightPERSampler",
     "IndexSelectStorage",
     "TrajectoryEnergy",
     "energy_preset",

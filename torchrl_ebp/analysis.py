@@ -50,7 +50,7 @@ def energy_td_correlation(
     if index is None:
         raise ValueError(
             "energy_td_correlation needs a replay buffer with a torchrl_ebp hindsight sampler "
-            "that has seen data (EnergyPrioritizedSampler or HERPrioritizedSampler)."
+            "that has seen data (EnergyPrioritizedSampler or HindsightPERSampler)."
         )
     rows = index.sampleable()
     if rows.numel() < 2:

@@ -5,7 +5,7 @@ and the relabel (:mod:`torchrl_ebp.her`); they differ only in how a transition i
 
 - :class:`EnergyPrioritizedSampler`: a trajectory with ``P ∝ E_traj^α`` (SPEC §2), then a
   uniform step; ``prioritize=False`` gives uniform HER.
-- :class:`HERPrioritizedSampler`: a transition from TorchRL's sum tree of TD-error priorities.
+- :class:`HindsightPERSampler`: a transition from TorchRL's sum tree of TD-error priorities.
 
 **How they plug into a buffer.** The samplers need no buffer subclass. TorchRL's writers
 call ``ReplayBuffer.mark_update(index)`` after every write, which forwards
@@ -38,7 +38,7 @@ sample flushes the queue (``TrajectoryIndex.write`` sizes its work with ``nonzer
 ``int(max)``) and rebuilds the tables (``int`` of the drawable step count, ``float`` of the
 priority total): a few syncs once per write, none per batch. ``mark_update`` syncs up to three
 times per write (the energy check's min and max, the queued-slot overlap test).
-``HERPrioritizedSampler.sample`` reads the sum tree's total and minimum on the host (TorchRL's
+``HindsightPERSampler.sample`` reads the sum tree's total and minimum on the host (TorchRL's
 tree API) and syncs once more to check for zero-priority draws.
 """
 
@@ -68,7 +68,7 @@ from torchrl_ebp.her import (
 )
 from torchrl_ebp.trajectories import TrajectoryIndex, WriteResult, reused_ids
 
-__all__ = ["EnergyPrioritizedSampler", "HERPrioritizedSampler"]
+__all__ = ["EnergyPrioritizedSampler", "HindsightPERSampler", "HERPrioritizedSampler"]
 
 _ENERGY_HINT = (
     "add torchrl_ebp.TrajectoryEnergy to the env (or apply it to collected batches) so every "
@@ -736,7 +736,7 @@ class EnergyPrioritizedSampler(_Hindsight, Sampler):
         )
 
 
-class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
+class HindsightPERSampler(_Hindsight, PrioritizedSampler):
     """HER + PER: TD-error priorities per transition in TorchRL's sum tree, then HER relabel.
 
     The paper's PER baseline. A transition enters the tree at the max priority seen so far
@@ -800,7 +800,7 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
             self._maybe_init_from_storage(storage)
             if storage.max_size > self._max_capacity:  # the C++ trees do not check their bounds
                 raise ValueError(
-                    f"HERPrioritizedSampler(max_capacity={self._max_capacity}) is smaller than "
+                    f"HindsightPERSampler(max_capacity={self._max_capacity}) is smaller than "
                     f"its storage ({storage.max_size} slots): the sum tree would be written past "
                     f"its end. Pass max_capacity={storage.max_size}, the storage's size."
                 )
@@ -855,7 +855,7 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
         p_min = float(self._min_tree.query(*bounds))
         if not p_sum > 0:
             raise RuntimeError(
-                "HERPrioritizedSampler: every priority is zero; keep eps > 0 so that a zero "
+                "HindsightPERSampler: every priority is zero; keep eps > 0 so that a zero "
                 "TD error leaves a transition drawable."
             )
         u_slot, u_goal, u_coin = self._draws(batch_size, 1).unbind(0)
@@ -936,3 +936,16 @@ class HERPrioritizedSampler(_Hindsight, PrioritizedSampler):
             f"{type(self).__name__}(strategy={self.strategy!r}, her_ratio={self.her_ratio}, "
             f"alpha={self._alpha}, beta={self._beta}, eps={self._eps})"
         )
+
+
+class HERPrioritizedSampler(HindsightPERSampler):
+    """Deprecated: the old name of :class:`HindsightPERSampler` (it did not say PER)."""
+
+    def __init__(self, *args, **kwargs):
+        warnings.warn(
+            "HERPrioritizedSampler is now HindsightPERSampler (HER + PER); the old name will be "
+            "removed in a later release.",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        super().__init__(*args, **kwargs)
