@@ -1,6 +1,7 @@
 """Curves and tables of the HER / HER+EBP / HER+PER comparison, from the committed logs alone.
 
     python recipes/report.py [results] [-o results] [--epochs 30 | --epochs ENV=N ...]
+        [--stats [ENV=B1,B2 ...]]
 
 Reads ``results/<env>/<arm>/seed<k>/`` (written by ``recipes/experiments.py``) and writes,
 per env, ``<env>/curves.png`` (test success against env steps, mean ± std over seeds) and
@@ -83,7 +84,10 @@ def steps_to_reach(grid: np.ndarray, curve: np.ndarray, level: float) -> float:
     return float(grid[reached[0]]) if reached.size else float("nan")
 
 
-def report_env(env_dir: Path, out_dir: Path, epochs: int | None = None) -> str:
+def report_env(
+    env_dir: Path, out_dir: Path, epochs: int | None = None, budgets: list[float] | None = None
+) -> str:
+    """The env's table (and, with ``budgets``, the rliable statistics of ``report_stats``)."""
     runs = load_runs(env_dir, epochs)
     if not runs:
         return ""
@@ -150,6 +154,12 @@ def report_env(env_dir: Path, out_dir: Path, epochs: int | None = None) -> str:
         ]
         lines.append("| " + " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
+    if budgets is not None:
+        import report_stats
+
+        stats = report_stats.arm_stats(runs, budgets)
+        text += "\n" + report_stats.stats_markdown(stats, env_dir.name)
+        report_stats.plot_stats(stats, env_dir.name, out_dir / env_dir.name / "stats.png")
     (out_dir / env_dir.name / "report.md").write_text(text)
     return text
 
@@ -166,12 +176,27 @@ def main() -> None:
         default=None,
         help="compare the first N epochs of every run: N, or ENV=N for each env",
     )
+    parser.add_argument(
+        "--stats",
+        nargs="*",
+        default=None,
+        metavar="ENV=B1,B2",
+        help="rliable IQM/CI, P(improvement) and steps-to-level (pip install -e '.[report]') at "
+        "env-step budgets per env, e.g. fetch_push=100000,150000; none given: the last common",
+    )
     args = parser.parse_args()
     out = args.out or args.results
     env_dirs = sorted(p for p in args.results.iterdir() if p.is_dir())
     epochs = {} if args.epochs is None else epochs_per_env([d.name for d in env_dirs], args.epochs)
+    budgets = {}
+    for item in args.stats or []:
+        env, _, values = item.partition("=")
+        if not values:
+            parser.error(f"--stats {item!r}: expected ENV=B1,B2,... (env steps)")
+        budgets[env] = [float(v) for v in values.split(",")]
     for env_dir in env_dirs:
-        print(report_env(env_dir, out, epochs.get(env_dir.name)))
+        stats = budgets.get(env_dir.name, []) if args.stats is not None else None
+        print(report_env(env_dir, out, epochs.get(env_dir.name), stats))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,171 @@
+"""rliable statistics of the arms of one env (``report.py --stats``; needs the report extra).
+
+The score of a run at a budget of B env steps is its mean test success over its last 5 test
+evaluations at or before B (10 episodes each: one evaluation is too noisy to rank runs by).
+Per budget: the IQM over runs with its 95 % stratified-bootstrap CI, and the probability of
+improvement P(arm > HER) with its CI; per level (0.5, 0.9): the env steps the arm's IQM curve
+needs to first reach it, with a bootstrap CI over runs ("not reached by N" where it does not).
+It also draws the IQM curves with their CI bands and the performance profiles at the largest
+budget.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+LAST = 5  # evaluations averaged into a score
+LEVELS = (0.5, 0.9)
+REPS = 2000  # bootstrap resamples
+LABELS = {"uniform": "HER", "ebp": "HER+EBP", "per": "HER+PER"}
+
+
+def score_matrix(runs: list[dict], grid: np.ndarray) -> np.ndarray:
+    """``[runs, 1, len(grid)]``: each run's mean success over its last ``LAST`` evaluations at
+    or before each budget of ``grid`` (rliable's layout: runs × tasks × budgets)."""
+    scores = np.empty((len(runs), 1, len(grid)))
+    for i, run in enumerate(runs):
+        for j, budget in enumerate(grid):
+            upto = run["success"][run["steps"] <= budget]
+            scores[i, 0, j] = upto[-LAST:].mean() if upto.size else 0.0
+    return scores
+
+
+def _first_reach(curve: np.ndarray, grid: np.ndarray, level: float) -> float:
+    """The first budget of ``grid`` where ``curve`` >= ``level``; ``2 × grid[-1]`` (a finite
+    "not reached", so that bootstrap percentiles stay defined) where it never is."""
+    hit = np.nonzero(curve >= level)[0]
+    return float(grid[hit[0]]) if hit.size else 2.0 * float(grid[-1])
+
+
+def arm_stats(
+    runs: dict[str, list[dict]], budgets: list[float], seed: int = 0, reps: int = REPS
+) -> dict:
+    """``{arm: {"iqm": {budget: (point, low, high)}, "reach": {level: (point, low, high)},
+    "p_improve": {budget: (point, low, high)}}}`` (P(arm > HER) for every arm but HER)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    common = min(run["steps"][-1] for arm_runs in runs.values() for run in arm_runs)
+    grid = np.unique(np.concatenate([run["steps"] for r in runs.values() for run in r]))
+    grid = grid[grid <= common]
+    budgets = [b for b in budgets if b <= common] or [common]
+    curves = {arm: score_matrix(arm_runs, grid) for arm, arm_runs in runs.items()}
+    at = {arm: curves[arm][:, :, np.searchsorted(grid, budgets)] for arm in runs}
+
+    def iqm_per_budget(scores):
+        return np.array([metrics.aggregate_iqm(scores[..., k]) for k in range(scores.shape[-1])])
+
+    np.random.seed(seed)  # rliable's bootstrap draws from numpy's global generator
+    point, ci = rly.get_interval_estimates(at, iqm_per_budget, reps=reps)
+    out = {arm: {"iqm": {}, "reach": {}, "p_improve": {}} for arm in runs}
+    for arm in runs:
+        for k, budget in enumerate(budgets):
+            out[arm]["iqm"][budget] = (point[arm][k], ci[arm][0][k], ci[arm][1][k])
+    for level in LEVELS:
+
+        def reach(scores, level=level):
+            return np.array([_first_reach(iqm_per_budget(scores), grid, level)])
+
+        r_point, r_ci = rly.get_interval_estimates(curves, reach, reps=reps)
+        for arm in runs:
+            out[arm]["reach"][level] = (r_point[arm][0], r_ci[arm][0][0], r_ci[arm][1][0])
+    if "uniform" in runs:
+        for arm in (a for a in runs if a != "uniform"):
+            for k, budget in enumerate(budgets):
+                pair = {f"{arm},uniform": (at[arm][..., k], at["uniform"][..., k])}
+                p_point, p_ci = rly.get_interval_estimates(
+                    pair, metrics.probability_of_improvement, reps=reps
+                )
+                key = f"{arm},uniform"
+                p_lo, p_hi = np.ravel(p_ci[key])
+                out[arm]["p_improve"][budget] = (float(np.ravel(p_point[key])[0]), p_lo, p_hi)
+    out["_grid"], out["_curves"], out["_budgets"], out["_reps"] = grid, curves, budgets, reps
+    return out
+
+
+def _fmt(value: float, last: float) -> str:
+    return f"> {last:.0f}" if value > last else f"{value:.0f}"
+
+
+def stats_markdown(stats: dict, env: str) -> str:
+    budgets, grid = stats["_budgets"], stats["_grid"]
+    arms = [a for a in stats if not a.startswith("_")]  # "_grid", ... are not arms
+    lines = [
+        f"#### {env}: IQM over runs with 95 % stratified-bootstrap CIs (rliable, {stats['_reps']} "
+        f"resamples); a run's score at B = its mean test success over its last {LAST} "
+        "evaluations up to B",
+        "",
+        "| arm | "
+        + " | ".join(f"IQM @ {b:.0f}" for b in budgets)
+        + " | "
+        + " | ".join(f"steps to IQM {lv}" for lv in LEVELS)
+        + " |",
+        "|---|" + "---|" * (len(budgets) + len(LEVELS)),
+    ]
+    for arm in arms:
+        cells = [f"{p:.3f} [{lo:.3f}, {hi:.3f}]" for p, lo, hi in stats[arm]["iqm"].values()]
+        for p, lo, hi in stats[arm]["reach"].values():
+            last = float(grid[-1])
+            cells.append(
+                f"not reached by {last:.0f}"
+                if p > last
+                else f"{_fmt(p, last)} [{_fmt(lo, last)}, {_fmt(hi, last)}]"
+            )
+        lines.append(
+            f"| {LABELS.get(arm, arm)} ({len(stats['_curves'][arm])} runs) | "
+            + " | ".join(cells)
+            + " |"
+        )
+    improve = [a for a in arms if stats[a]["p_improve"]]
+    if improve:
+        lines += [
+            "",
+            "| P(arm > HER) | " + " | ".join(f"@ {b:.0f}" for b in budgets) + " |",
+            "|---|" + "---|" * len(budgets),
+        ]
+        for arm in improve:
+            cells = [
+                f"{p:.2f} [{lo:.2f}, {hi:.2f}]" for p, lo, hi in stats[arm]["p_improve"].values()
+            ]
+            lines.append(f"| {LABELS.get(arm, arm)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_stats(stats: dict, env: str, path: Path) -> None:
+    """IQM curves with their CI bands (left) and performance profiles at the largest budget."""
+    import matplotlib.pyplot as plt
+    from rliable import library as rly
+    from rliable import metrics
+
+    grid, curves = stats["_grid"], stats["_curves"]
+    arms = [a for a in stats if not a.startswith("_")]
+
+    def iqm_curve(scores):
+        return np.array([metrics.aggregate_iqm(scores[..., k]) for k in range(scores.shape[-1])])
+
+    np.random.seed(1)
+    point, ci = rly.get_interval_estimates(curves, iqm_curve, reps=500)
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    for arm in arms:
+        left.plot(grid, point[arm], label=LABELS.get(arm, arm))
+        left.fill_between(grid, ci[arm][0], ci[arm][1], alpha=0.2)
+    left.set(xlabel="env steps", ylabel="IQM test success", ylim=(-0.02, 1.02), title=env)
+    left.grid(alpha=0.3)
+    left.legend()
+    last = {arm: curves[arm][:, :, -1] for arm in arms}
+    taus = np.linspace(0.0, 1.0, 41)
+    profiles, profile_cis = rly.create_performance_profile(last, taus, reps=500)
+    for arm in arms:
+        right.plot(taus, profiles[arm], label=LABELS.get(arm, arm))
+        right.fill_between(taus, profile_cis[arm][0], profile_cis[arm][1], alpha=0.2)
+    right.set(
+        xlabel="test success τ",
+        ylabel="fraction of runs with score > τ",
+        title=f"performance profile @ {grid[-1]:.0f} steps",
+    )
+    right.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)

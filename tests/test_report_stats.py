@@ -1,0 +1,58 @@
+"""recipes/report_stats.py: rliable's IQM, CIs, P(improvement) and steps-to-level on runs whose
+values are worked out by hand."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rliable")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+import report_stats  # noqa: E402
+
+STEPS = np.arange(1, 11) * 1000.0  # 10 evaluations, one per 1000 env steps
+
+
+def run(success) -> dict:
+    return {"steps": STEPS, "success": np.asarray(success, dtype=float)}
+
+
+def flat(value: float) -> dict:
+    return run([value] * 10)
+
+
+def test_iqm_probability_of_improvement_and_steps_to_level():
+    """HER: 4 runs flat at 0, 0.2, 0.4, 1.0: IQM = mean of the middle two = 0.3 at any budget.
+    EBP: 4 runs rising 0.1 per evaluation from 0.1 (each score = the mean of the last 5
+    evaluations: at 10000 steps (0.6 + … + 1.0) / 5 = 0.8; at 5000, 0.3), so its IQM reaches
+    0.5 at 7000 steps (mean of 0.3..0.7) and never reaches 0.9. P(EBP > HER) at 10000 steps:
+    EBP's 0.8 beats 0, 0.2, 0.4 and loses to 1.0 for each pair: 3/4."""
+    rising = [0.1 * (k + 1) for k in range(10)]
+    runs = {"uniform": [flat(0.0), flat(0.2), flat(0.4), flat(1.0)], "ebp": [run(rising)] * 4}
+    stats = report_stats.arm_stats(runs, [5000.0, 10000.0], reps=200)
+    assert stats["_budgets"] == [5000.0, 10000.0]
+    her, ebp = stats["uniform"], stats["ebp"]
+    assert her["iqm"][10000.0][0] == pytest.approx(0.3)
+    assert ebp["iqm"][5000.0][0] == pytest.approx(0.3)
+    assert ebp["iqm"][10000.0] == pytest.approx((0.8, 0.8, 0.8))  # identical runs: no spread
+    low, high = her["iqm"][10000.0][1:]
+    assert 0.0 <= low < 0.3 < high <= 1.0
+    assert ebp["reach"][0.5][0] == 7000.0
+    assert ebp["reach"][0.9][0] > STEPS[-1]  # "not reached"
+    assert ebp["p_improve"][10000.0][0] == pytest.approx(0.75)
+    text = report_stats.stats_markdown(stats, "toy")
+    assert "0.300 [" in text and "| HER+EBP (4 runs) |" in text and "not reached by 10000" in text
+    assert "0.75 [" in text
+
+
+def test_budgets_past_the_runs_fall_back_to_the_last_common_step(tmp_path):
+    runs = {"uniform": [flat(0.1), flat(0.3)], "ebp": [flat(0.5), flat(0.7)]}
+    stats = report_stats.arm_stats(runs, [50_000.0], reps=200)
+    assert stats["_budgets"] == [10000.0]
+    assert stats["ebp"]["iqm"][10000.0][0] == pytest.approx(0.6)
+    assert stats["ebp"]["p_improve"][10000.0][0] == pytest.approx(1.0)
+    report_stats.plot_stats(stats, "toy", tmp_path / "stats.png")
+    assert (tmp_path / "stats.png").stat().st_size > 0
