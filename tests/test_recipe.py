@@ -275,6 +275,8 @@ def test_resume_refuses_bad_paths_and_configs(tmp_path):
         (["env=fetch_reach"], {"MUJOCO_GL": "no-such-backend"}, "unset MUJOCO_GL"),
         (["logger=wandb"], None, "pip install wandb"),
         (["device=cuda"], None, "no CUDA device is available"),
+        (["epochs=0"], None, "epochs=0: expected an int >= 1"),
+        (["buffer_size=50"], None, "buffer_size=50: smaller than one cycle's 100 frames"),
     ],
     ids=[
         "unknown-preset",
@@ -284,6 +286,8 @@ def test_resume_refuses_bad_paths_and_configs(tmp_path):
         "gl-backend",
         "missing-logger",
         "no-cuda",
+        "no-epochs",
+        "tiny-buffer",
     ],
 )
 def test_bad_input_fails_before_training_with_a_clear_message(tmp_path, overrides, env, message):
@@ -295,6 +299,8 @@ def test_bad_input_fails_before_training_with_a_clear_message(tmp_path, override
     assert out.returncode != 0
     assert message in out.stderr, out.stderr[-3000:]
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+    if overrides[0].startswith(("epochs", "buffer_size")):  # refused before the run dir exists
+        assert not (tmp_path / "run").exists()
 
 
 def test_unknown_preset_lists_the_presets(tmp_path):
