@@ -43,7 +43,8 @@ from torchrl.objectives.value import TD0Estimator
 from torchrl_ebp.energy import check_energy_params
 from torchrl_ebp.her import goal_steps, uniforms
 from torchrl_ebp.normalizers import RunningNormalizer
-from torchrl_ebp.sampler import EnergyPrioritizedSampler, HindsightPERSampler
+from torchrl_ebp.per import HindsightPERSampler
+from torchrl_ebp.sampler import EnergyPrioritizedSampler
 from torchrl_ebp.storage import IndexSelectStorage
 from torchrl_ebp.trajectories import episode_starts
 from torchrl_ebp.transforms import TrajectoryEnergy

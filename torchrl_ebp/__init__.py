@@ -5,12 +5,9 @@ from torchrl_ebp.envs import make_goal_env
 
 # isort: split
 from torchrl_ebp.energy import quaternion_to_euler, trajectory_energy, transition_energy
+from torchrl_ebp.per import HERPrioritizedSampler, HindsightPERSampler
 from torchrl_ebp.presets import energy_preset
-from torchrl_ebp.sampler import (
-    EnergyPrioritizedSampler,
-    HERPrioritizedSampler,
-    HindsightPERSampler,
-)
+from torchrl_ebp.sampler import EnergyPrioritizedSampler
 from torchrl_ebp.storage import IndexSelectStorage
 from torchrl_ebp.transforms import TrajectoryEnergy
 
