@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from tensordict import TensorDict
+from tensordict import LazyStackedTensorDict, TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_ebp import EnergyPrioritizedSampler, HindsightPERSampler, her, rewards
@@ -206,3 +206,52 @@ def test_rewards_are_scored_against_the_next_desired_goal():
     )
     out = her.relabel(batch, torch.zeros(2, 3), torch.zeros(2, dtype=torch.bool), her.fetch_reward)
     assert out["next", "reward"].squeeze(-1).tolist() == [0.0, 0.0]
+
+
+def test_uniforms_draw_from_the_given_generator():
+    """The same seed gives the same draws as torch.rand on that generator, whatever the global
+    RNG does in between; without a generator they come from the global RNG."""
+    torch.manual_seed(123)
+    expected = torch.rand((2, 5), generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    got = her.uniforms((2, 5), torch.Generator().manual_seed(7))
+    assert torch.equal(got, expected) and got.device.type == "cpu"
+    torch.manual_seed(9)
+    first = her.uniforms((3,))
+    torch.manual_seed(9)
+    assert torch.equal(first, torch.rand(3, dtype=torch.float64))
+
+
+def test_relabel_keeps_the_stored_dtypes_and_shapes():
+    """float64 candidate goals into a float32 batch stay float32; a stored float64 reward of
+    shape [B] keeps that shape and dtype; a batch without ("next", "desired_goal") gets the new
+    goal there too."""
+    batch = _batch()
+    batch["next", "reward"] = torch.full((4,), 5.0, dtype=torch.float64)
+    goal = batch["next", "achieved_goal"].double() + 0.25
+    mask = torch.tensor([True, False, True, False])
+    out = her.relabel(batch, goal, mask, her.fetch_reward)
+    assert out["desired_goal"].dtype == torch.float32
+    assert torch.equal(out["desired_goal"][mask], goal[mask].float())
+    assert out["next", "reward"].shape == (4,) and out["next", "reward"].dtype == torch.float64
+    assert out["next", "reward"].tolist() == [-1.0, -1.0, -1.0, -1.0]  # 0.43 m and 16 m away
+    no_next = _batch().exclude(("next", "desired_goal"))
+    out = her.relabel(no_next, goal, mask, her.fetch_reward)
+    assert torch.equal(out["next", "desired_goal"], out["desired_goal"])
+
+
+def test_relabel_of_a_lazily_stacked_batch_equals_the_plain_one():
+    """A batch that is not a plain TensorDict takes the checked set() path: same result."""
+    plain = _batch()
+    lazy = LazyStackedTensorDict(*_batch().unbind(0), stack_dim=0)
+    assert type(lazy) is not TensorDict
+    goal = plain["next", "achieved_goal"].clone()
+    mask = torch.tensor([True, False, False, True])
+    a = her.relabel(plain, goal, mask, her.fetch_reward)
+    b = her.relabel(lazy, goal, mask, her.fetch_reward)
+    for key in ("desired_goal", ("next", "desired_goal"), ("next", "reward"), "her_relabeled"):
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_a_reward_fn_returning_no_numbers_is_named_by_type(reward_fn):
+    with pytest.raises(TypeError, match=r"got str: "):
+        her.relabel(_batch(), torch.zeros(4, 3), torch.ones(4, dtype=torch.bool), lambda a, g: "r")

@@ -199,3 +199,59 @@ def test_load_state_cleans_stale_record_slots():
     other.write(_t(3, 0), _done(True, True), key=_t(5, 6))  # overwrites traj 4
     assert _trajectories(other) == [(5, [2, 3]), (6, [0])]
     _check_invariants(other)
+
+
+def test_episode_starts_of_flat_and_batched_done_flags():
+    from torchrl_ebp.trajectories import episode_starts
+
+    done = _done(False, False, True, False, True, True)
+    assert episode_starts(done).tolist() == [True, False, False, True, False, True]
+    batched = torch.stack([done, _done(True, False, False, False, True, False)])
+    assert episode_starts(batched).tolist() == [
+        [True, False, False, True, False, True],
+        [True, True, False, False, False, True],
+    ]
+    assert episode_starts(done).dtype == torch.bool
+
+
+def test_reused_ids_names_only_the_ids_that_go_on_after_their_done():
+    """Ids 3 and 7 interleaved: 7 ends at its second row and goes on, 3 is sound."""
+    from torchrl_ebp.trajectories import reused_ids
+
+    key, done = _t(3, 7, 3, 7, 7), _done(False, True, False, False, True)
+    assert reused_ids(key, done).tolist() == [7]
+    assert reused_ids(_t(3, 7, 3, 7), _done(False, False, True, True)).tolist() == []
+    assert reused_ids(_t(4, 4, 9, 9, 4), _done(True, False, False, True, True)).tolist() == [4]
+
+
+def test_an_invalidated_slot_is_owned_by_no_record():
+    index = TrajectoryIndex(6)
+    index.write(_t(0, 1, 2), _done(False, False, True), key=_t(5, 5, 5))
+    index.write(_t(3, 4), _done(False, True), key=_t(8, 8))
+    removed = index.invalidate(_t(1))
+    assert sorted(removed.tolist()) == [0, 1, 2]
+    assert index.slot_record[_t(0, 1, 2)].tolist() == [-1, -1, -1]
+    assert index.is_sampleable_slot(_t(0, 1, 2, 3, 4)).tolist() == [False] * 3 + [True] * 2
+    assert _trajectories(index) == [(8, [3, 4])]
+
+
+def test_drawable_with_incomplete_trajectories():
+    """include_incomplete: an open one-step record may be drawn, an open record that lost a
+    slot may not; a closed intact record may always be."""
+    index = TrajectoryIndex(8)
+    index.write(_t(0, 1), _done(False, True), key=_t(1, 1))  # closed
+    index.write(_t(2), _done(False), key=_t(2))  # open, one step
+    index.write(_t(3, 4), _done(False, False), key=_t(3, 3))  # open
+    index.invalidate(_t(3))  # ... and overwritten
+    keys = lambda rows: sorted(index.key[rows].tolist())  # noqa: E731
+    assert keys(index.sampleable()) == [1]
+    assert keys(index.sampleable(include_incomplete=True)) == [1, 2]
+
+
+def test_an_empty_write_changes_nothing():
+    index = TrajectoryIndex(4)
+    index.write(_t(0, 1), _done(False, True))
+    result = index.write(_t(), _done())
+    assert result.completed.dtype == torch.long and result.completed.numel() == 0
+    assert result.removed.numel() == 0
+    assert _trajectories(index) == [(0, [0, 1])]
