@@ -255,3 +255,18 @@ def test_an_empty_write_changes_nothing():
     assert result.completed.dtype == torch.long and result.completed.numel() == 0
     assert result.removed.numel() == 0
     assert _trajectories(index) == [(0, [0, 1])]
+
+
+def test_a_slot_overwritten_under_an_open_record_points_nowhere():
+    """Rows 0 and 1 are closed records; an open record (row 2) loses its slot 5: slot 5 must
+    belong to no record (not to row 1 or any other), and the open record is no longer intact."""
+    index = TrajectoryIndex(8)
+    index.write(_t(0, 1, 2), _done(False, False, True), key=_t(5, 5, 5))
+    index.write(_t(3, 4), _done(False, True), key=_t(8, 8))
+    index.write(_t(5), _done(False), key=_t(9))
+    assert index.invalidate(_t(5)).numel() == 0  # nothing sampleable was lost
+    assert index.slot_record[5].item() == -1
+    assert index.is_sampleable_slot(_t(5)).tolist() == [False]
+    assert _trajectories(index) == [(5, [0, 1, 2]), (8, [3, 4])]
+    index.write(_t(6), _done(True), key=_t(9))  # the rest of it: never sampleable
+    assert _trajectories(index) == [(5, [0, 1, 2]), (8, [3, 4])]
