@@ -37,9 +37,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from experiments import epochs_per_env  # noqa: E402
 from plot import read_scalar  # noqa: E402
+from report_stats import LABELS  # noqa: E402  (numpy only; rliable is imported on use)
 
 ARMS = ("uniform", "ebp", "per")
-LABELS = {"uniform": "HER", "ebp": "HER+EBP", "per": "HER+PER"}
 LAST = 5  # epochs averaged in "success, last 5 epochs"
 
 

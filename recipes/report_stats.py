@@ -18,7 +18,8 @@ import numpy as np
 LAST = 5  # evaluations averaged into a score
 LEVELS = (0.5, 0.9)
 REPS = 2000  # bootstrap resamples
-LABELS = {"uniform": "HER", "ebp": "HER+EBP", "per": "HER+PER"}
+# the arms of recipes/experiments.py, and benchmarks/bare_ddpg_her.py run as a learner
+LABELS = {"uniform": "HER", "ebp": "HER+EBP", "per": "HER+PER", "bare": "bare PyTorch DDPG+HER"}
 
 
 def score_matrix(runs: list[dict], grid: np.ndarray) -> np.ndarray:
