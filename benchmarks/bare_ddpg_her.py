@@ -75,7 +75,7 @@ class BareDDPGHER:
     def __init__(self, env_id: str, *, seed: int, episodes: int, batches: int, batch_size: int,
                  buffer_size: int, gamma: float, horizon: int, num_envs: int = 1,
                  eval_episodes: int = 10, noise_eps=0.2, random_eps=0.3, her_ratio=0.8,
-                 lr=1e-3, polyak=0.95, action_l2=1.0, threshold=0.05):
+                 lr=1e-3, polyak=0.95, action_l2=1.0, threshold=0.05, seeding="episode"):
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.num_envs = num_envs
@@ -88,6 +88,10 @@ class BareDDPGHER:
         self.max_u = float(self.envs.single_action_space.high.max())
         self.T, self.episodes, self.batches, self.B = horizon, episodes, batches, batch_size
         self.eval_episodes, self.seed, self.resets = eval_episodes, seed, 0
+        # "episode": each episode's reset seeded; "recipe": the recipe's scheme (a swap test)
+        if seeding not in ("episode", "recipe"):
+            raise ValueError(f"seeding={seeding!r}: expected 'episode' or 'recipe'.")
+        self.seeding, self.env_steps, self.tests = seeding, 0, 0
         self.gamma, self.noise_eps, self.random_eps = gamma, noise_eps, random_eps
         self.her_ratio, self.polyak, self.action_l2, self.threshold = (
             her_ratio, polyak, action_l2, threshold)
@@ -125,9 +129,15 @@ class BareDDPGHER:
     def rollout(self, envs, n_episodes: int, explore: bool):
         """``n_episodes`` whole episodes: obs/ag ``[n, T+1, ·]``, g ``[n, T, G]``, u, success."""
         out = {"obs": [], "ag": [], "g": [], "u": [], "success": []}
+        if self.seeding == "recipe":  # as recipes/workers.collect: one seeded reset per batch
+            base = self.seed + (self.env_steps if explore else 10**9 + self.tests)
+            envs.reset(seed=base)
         for _ in range(n_episodes // envs.num_envs):
             self.resets += 1
-            ob, _ = envs.reset(seed=self.seed * 10**6 + self.resets * envs.num_envs)
+            if self.seeding == "recipe":
+                ob, _ = envs.reset()
+            else:
+                ob, _ = envs.reset(seed=self.seed * 10**6 + self.resets * envs.num_envs)
             obs, ag, g, u = [ob["observation"]], [ob["achieved_goal"]], [], []
             for _ in range(self.T):
                 g.append(ob["desired_goal"])
@@ -140,6 +150,10 @@ class BareDDPGHER:
             for key, seq in (("obs", obs), ("ag", ag), ("g", g), ("u", u)):
                 out[key].append(torch.from_numpy(np.stack(seq, 1)).float())
             out["success"].append(torch.as_tensor(info["is_success"], dtype=torch.float32))
+        if explore:
+            self.env_steps += n_episodes * self.T
+        else:
+            self.tests += 1
         return {k: torch.cat(v) for k, v in out.items()}
 
     # ---- storing and sampling ----------------------------------------------------------------
@@ -224,6 +238,7 @@ class BareDDPGHER:
         state = dict(
             {name: getattr(self, name).state_dict() for name in self.NETS},
             norm=[vars(self.o_norm), vars(self.g_norm)], stored=self.stored, resets=self.resets,
+            counters=dict(env_steps=self.env_steps, tests=self.tests),
             buffer={k: getattr(self, k)[:n] for k in ("obs", "ag", "g", "u")},
             rng=dict(torch=torch.get_rng_state(), numpy=self.rng.bit_generator.state), **extra,
         )
@@ -238,6 +253,8 @@ class BareDDPGHER:
         for norm, saved in zip((self.o_norm, self.g_norm), state["norm"], strict=True):
             vars(norm).update(saved)
         self.stored, self.resets = state["stored"], state["resets"]
+        counters = state.get("counters", {})
+        self.env_steps, self.tests = counters.get("env_steps", 0), counters.get("tests", 0)
         n = min(self.stored, self.size)
         for key, value in state["buffer"].items():
             getattr(self, key)[:n] = value
@@ -262,6 +279,7 @@ def learn(args) -> None:
     learner = BareDDPGHER(
         args.env, seed=args.seed, episodes=args.episodes, batches=args.batches,
         batch_size=256, buffer_size=1_000_000, gamma=1 - 1 / 50, horizon=50,
+        seeding=args.seeding,
     )
     epoch, elapsed = 0, 0.0
     if (out / "checkpoint.pt").is_file():
@@ -304,5 +322,7 @@ if __name__ == "__main__":
     parser.add_argument("--episodes", type=int, default=2, help="episodes per cycle")
     parser.add_argument("--batches", type=int, default=40, help="updates per cycle")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seeding", choices=("episode", "recipe"), default="episode",
+                        help="env resets: each seeded, or the recipe's one seeded reset a batch")
     parser.add_argument("--out", required=True, help="logs and checkpoint.pt")
     learn(parser.parse_args())
