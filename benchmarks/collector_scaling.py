@@ -34,6 +34,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
+import agent as recipe_agent  # noqa: E402  (recipes/agent.py)
 import torch  # noqa: E402
 import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before torchrl)
 import workers  # noqa: E402  (recipes/workers.py)
@@ -81,7 +82,7 @@ class Setup:
     def __init__(self, name: str, cfg, build):
         self.name, self.cfg = name, cfg
         env = recipe.make_env(cfg.env)
-        _, _, policy, _ = recipe.make_agent(cfg, env, torch.device("cpu"))
+        _, _, policy, _ = recipe_agent.make_agent(cfg, env, torch.device("cpu"))
         env.close()
         self.collector = build(cfg, policy)
         self.batches = iter(self.collector)
@@ -129,8 +130,12 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="tiny CI size")
     parser.add_argument("--cycles", type=int, help="timed cycles per setup")
     parser.add_argument("--no-ray", action="store_true", help="skip the Ray setups")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="default: benchmarks/results; with --quick a temporary folder")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="default: benchmarks/results; with --quick a temporary folder",
+    )
     args = parser.parse_args()
     args.out = output_dir(args.out, args.quick, "collector_scaling")
     sched = dict(QUICK if args.quick else FULL)

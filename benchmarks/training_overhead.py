@@ -11,7 +11,7 @@ The analog of the paper's Table 2 (training time relative to HER: EBP ~0.97-1.02
 Arms (all in one process, CPU, one torch thread as the recipe):
 
 - ``uniform``, ``ebp``, ``per``: ``recipes/ddpg_her_ebp.py``'s learner, built by the recipe's own
-  builders (``recipes/utils.py``) from its Hydra config (``hydra.compose`` with
+  builders (``recipes/utils.py``, ``agent.py``) from its Hydra config (``hydra.compose`` with
   ``env=... sampler=...`` overrides), same seed, same schedule. A cycle is the recipe's cycle:
   ``episodes_per_cycle`` episodes collected, stored and fed to the normalisers (*collect*), then
   the recipe's ``updates_per_cycle`` (``batches`` with one worker) updates, each ``rb.sample()``
@@ -52,6 +52,8 @@ RECIPES = ROOT / "recipes"
 sys.path.insert(0, str(RECIPES))
 
 
+import agent as recipe_agent  # noqa: E402  (recipes/agent.py)
+import checkpoints  # noqa: E402  (recipes/checkpoints.py)
 import numpy as np  # noqa: E402
 import run_logs  # noqa: E402
 import torch  # noqa: E402
@@ -126,11 +128,13 @@ class RecipeArm:
         recipe.seed_everything(cfg.seed)
         reward_fn = recipe.make_reward_fn(cfg.env)
         env = recipe.make_env(cfg.env)
-        self.actor, critic, exploration, self.normalizers = recipe.make_agent(cfg, env, self.device)
+        self.actor, critic, exploration, self.normalizers = recipe_agent.make_agent(
+            cfg, env, self.device
+        )
         max_u = float(env.action_spec_unbatched.space.high.max())
         env.close()
-        self.loss, self.target_updater = recipe.make_loss(cfg, self.actor, critic, max_u)
-        self.optimizer = recipe.make_optimizers(cfg, self.actor, critic)
+        self.loss, self.target_updater = recipe_agent.make_loss(cfg, self.actor, critic, max_u)
+        self.optimizer = recipe_agent.make_optimizers(cfg, self.actor, critic)
         self.rb = recipe.make_replay_buffer(cfg, reward_fn)
         self.energy = recipe.make_energy(cfg.env)
         self.collector = workers.make_collector(
@@ -147,7 +151,7 @@ class RecipeArm:
         self.test_batches = iter(self.evaluator)
         self.run_dir = Path(tempfile.mkdtemp(prefix=f"training_overhead_{sampler}_"))
         self.logger = run_logs.make_logger(cfg, self.run_dir, None)
-        self.progress = recipe.Progress()
+        self.progress = checkpoints.Progress()
         self.env_steps = self.updates = 0
         self.updates_per_cycle = recipe.updates_per_cycle(cfg)  # as the recipe's loop
         self.times: dict[str, list[float]] = defaultdict(list)  # phase -> seconds per cycle
@@ -167,7 +171,7 @@ class RecipeArm:
         episodes = self.energy(workers.number_episodes(episodes, self.env_steps // cfg.env.horizon))
         energy = time.perf_counter() - e0
         rb.extend(episodes)
-        recipe.update_normalizers(self.normalizers, episodes, cfg)
+        recipe_agent.update_normalizers(self.normalizers, episodes, cfg)
         self.env_steps += episodes.numel()
         collect = time.perf_counter() - t0
 
@@ -213,7 +217,7 @@ class RecipeArm:
         )
         t1 = time.perf_counter()
         self.progress.env_steps = self.env_steps
-        recipe.save_checkpoint(
+        checkpoints.save_checkpoint(
             self.run_dir, cfg, self.progress, self.loss, self.optimizer, self.rb, self.logger
         )
         t2 = time.perf_counter()

@@ -9,7 +9,8 @@ updates the obs/goal normalisers from them, runs ``batches`` DDPG updates per wo
 targets. An epoch is ``cycles`` cycles, then ``eval_episodes`` deterministic episodes per
 worker (success = ``is_success`` at the last step), logging and a checkpoint. Workers are local
 processes or Ray actors (``workers.py``); the learner and the buffer stay in this process. The
-builders are in ``utils.py``; the hyperparameters in ``config/``.
+builders are in ``utils.py`` (env, buffer), ``agent.py`` (nets, loss) and ``checkpoints.py``;
+the hyperparameters in ``config/``.
 """
 
 from __future__ import annotations
@@ -20,32 +21,41 @@ import time
 import hydra
 import torch
 import tqdm
-from omegaconf import DictConfig, OmegaConf
-from run_logs import make_logger, rewind_logs
-from utils import (
-    GracefulInterrupt,
-    Progress,
+
+# isort: split
+from utils import (  # first: the quiet start and the MuJoCo check, before torchrl
     anneal_updates,
     check_config,
     check_env,
-    load_checkpoint,
-    make_agent,
+    evaluation_scores,
     make_energy,
     make_env,
-    make_loss,
-    make_optimizers,
     make_replay_buffer,
     make_reward_fn,
-    max_action,
     per_beta,
-    prepare_run_dir,
     resolve_device,
     resolve_threads,
-    save_checkpoint,
     seed_everything,
-    update_normalizers,
     updates_per_cycle,
 )
+
+# isort: split
+from agent import (
+    make_agent,
+    make_loss,
+    make_optimizers,
+    max_action,
+    update_normalizers,
+)
+from checkpoints import (
+    GracefulInterrupt,
+    Progress,
+    load_checkpoint,
+    prepare_run_dir,
+    save_checkpoint,
+)
+from omegaconf import DictConfig, OmegaConf
+from run_logs import make_logger, rewind_logs
 from workers import (
     WorkerFailure,
     check_collector_config,
@@ -108,7 +118,6 @@ def main(cfg: DictConfig) -> None:
     interrupt.install()
     workers = cfg.collector.num_workers
     updates = updates_per_cycle(cfg)
-    buffer_episodes = cfg.buffer_size // cfg.env.horizon
 
     start = time.perf_counter() - progress.elapsed
     pbar = tqdm.tqdm(
@@ -135,7 +144,7 @@ def main(cfg: DictConfig) -> None:
                 episodes = add_energy(number_episodes(episodes, progress.episodes))
                 rb.extend(episodes)
                 update_normalizers(normalizers, episodes, cfg)
-                progress.add_episodes(episodes, buffer_episodes)
+                progress.add_episodes(episodes)
                 t1 = time.perf_counter()
 
                 # 2. DDPG updates on relabeled batches
@@ -175,14 +184,13 @@ def main(cfg: DictConfig) -> None:
                 role="test",
                 env_id=cfg.env.id,
             )
-            test_success = (
-                test["next", "is_success"][test["next", "done"].squeeze(-1)].double().mean().item()
-            )
+            test_success, at_reset = evaluation_scores(test, reward_fn)
             means = progress.means()
-            energy = progress.episode_energy
+            energy = rb.sampler.trajectory_energies(rb.storage)  # E_traj of the buffer
             steps_per_cycle = workers * cfg.episodes_per_cycle * cfg.env.horizon
             metrics = {
                 "test/success": test_success,
+                "test/success_at_reset": at_reset,  # episodes that start solved
                 "train/success": means["train_success"],
                 "train/loss_actor": means["loss_actor"],
                 "train/loss_critic": means["loss_critic"],

@@ -23,6 +23,11 @@ from tensordict import TensorDict
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "ddpg_her_ebp.py"
 PLOT = ROOT / "recipes" / "plot.py"
+sys.path.insert(0, str(ROOT / "recipes"))
+import agent as recipe_agent  # noqa: E402  (recipes/agent.py)
+import checkpoints  # noqa: E402  (recipes/checkpoints.py)
+import utils  # noqa: E402  (recipes/utils.py)
+
 # a short schedule: 3 cycles of 2 episodes and 5 updates per epoch, 2 test episodes
 TINY = ["cycles=3", "batches=5", "eval_episodes=2", "buffer_size=5000"]
 
@@ -51,20 +56,6 @@ def steps_of(path: Path) -> list[str]:
 
 def checkpoint(run_dir: Path) -> dict:
     return torch.load(run_dir / "checkpoint.pt", weights_only=False)
-
-
-@pytest.fixture(scope="module")
-def utils():
-    """recipes/utils.py, imported under a name of its own (its sibling modules from recipes/)."""
-    if str(ROOT / "recipes") not in sys.path:
-        sys.path.insert(0, str(ROOT / "recipes"))
-    spec = importlib.util.spec_from_file_location(
-        "ddpg_her_ebp_utils", ROOT / "recipes" / "utils.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve their annotations through it
-    spec.loader.exec_module(module)
-    return module
 
 
 def compose(*overrides: str):
@@ -162,13 +153,13 @@ def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler,
 KILLED_AT_EPOCH_2_CHECKPOINT = """
 import os, runpy, signal, sys
 sys.path.insert(0, {recipes!r})
-import utils
-save = utils.save_checkpoint
+import checkpoints
+save = checkpoints.save_checkpoint
 def save_or_die(run_dir, cfg, progress, *args):
     if progress.epoch == 2:
         os.kill(os.getpid(), signal.SIGKILL)
     save(run_dir, cfg, progress, *args)
-utils.save_checkpoint = save_or_die
+checkpoints.save_checkpoint = save_or_die
 sys.argv = [{recipe!r}, *sys.argv[1:]]
 runpy.run_path({recipe!r}, run_name="__main__")
 """
@@ -222,7 +213,7 @@ def test_per_beta_anneals_once_over_the_first_budget_when_resumed_with_more_epoc
     assert [value for _, value in beta] == pytest.approx([0.68, 0.98, 1.0], abs=1e-6)
 
 
-def test_resume_refuses_a_checkpoint_of_the_whole_buffer_format(tmp_path, utils):
+def test_resume_refuses_a_checkpoint_of_the_whole_buffer_format(tmp_path):
     """A checkpoint written before the incremental buffer (``buffer_dir``, two optimizers) is
     refused before any work, naming the version that reads it."""
     run_dir = tmp_path / "old"
@@ -232,7 +223,15 @@ def test_resume_refuses_a_checkpoint_of_the_whole_buffer_format(tmp_path, utils)
         run_dir / "checkpoint.pt",
     )
     with pytest.raises(ValueError, match=r"before 2026-12-15.*5811a5f"):
-        utils.prepare_run_dir(compose(f"resume={run_dir}", "epochs=2"))
+        checkpoints.prepare_run_dir(compose(f"resume={run_dir}", "epochs=2"))
+
+
+def test_progress_of_a_checkpoint_with_the_old_buffer_energies_loads():
+    """Checkpoints written before the buffer's energies came from the sampler hold
+    ``episode_energy``; the progress loads from them without it, every counter kept."""
+    state = checkpoints.Progress(epoch=3, cycle=2, env_steps=700, updates=41).state_dict()
+    progress = checkpoints.Progress.from_state({**state, "episode_energy": torch.ones(4)})
+    assert progress == checkpoints.Progress(epoch=3, cycle=2, env_steps=700, updates=41)
 
 
 def test_resume_refuses_bad_paths_and_configs(tmp_path):
@@ -384,11 +383,11 @@ def test_smoke_one_short_epoch(tmp_path, preset):
 
 
 @pytest.fixture
-def agent(utils):
+def agent():
     cfg = compose("env=fetch_reach")
     env = utils.env_maker(cfg.env)()
-    actor, critic, policy, normalizers = utils.make_agent(cfg, env, torch.device("cpu"))
-    loss, updater = utils.make_loss(cfg, actor, critic, 1.0)
+    actor, critic, policy, normalizers = recipe_agent.make_agent(cfg, env, torch.device("cpu"))
+    loss, updater = recipe_agent.make_loss(cfg, actor, critic, 1.0)
     batch = env.rollout(50, policy, break_when_any_done=False)
     env.close()
     return cfg, actor, critic, normalizers, loss, updater, batch
@@ -455,12 +454,12 @@ def test_targets_share_the_normaliser_statistics_and_soft_update_the_weights(age
     torch.testing.assert_close(target, 0.95 * before + 0.05 * weight)
 
 
-def test_exploration_adds_noise_then_random_actions(utils):
+def test_exploration_adds_noise_then_random_actions():
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     cfg = compose("env=fetch_reach")
     env = utils.env_maker(cfg.env)()
-    actor, _, policy, _ = utils.make_agent(cfg, env, torch.device("cpu"))
+    actor, _, policy, _ = recipe_agent.make_agent(cfg, env, torch.device("cpu"))
     td = env.reset().expand(20000).clone()
     env.close()
     _, gaussian, random_action = policy
@@ -481,7 +480,35 @@ def test_exploration_adds_noise_then_random_actions(utils):
     )  # U[-1, 1]: 0.58
 
 
-def test_normaliser_update_uses_relabeled_goals(utils):
+def test_evaluation_scores_success_at_the_last_step_and_at_reset():
+    """3 test episodes of 4 steps. Success at the last step: only episode 0 (episode 1 succeeds
+    mid-way, then fails) -> 1/3. At reset, the object is 0.03, 0.049 and 0.051 from the goal:
+    fetch_reward's 5 cm threshold makes 2 of 3 start solved -> 2/3."""
+    from torchrl_ebp.rewards import fetch_reward
+
+    n, start_distance = 12, [0.03, 0.049, 0.051]
+    achieved = torch.zeros(n, 3)
+    desired = torch.zeros(n, 3)
+    desired[:, 0] = torch.tensor(start_distance).repeat_interleave(4)
+    achieved[torch.tensor([1, 2, 3, 5, 6, 7, 9, 10, 11]), 0] = 1.0  # moved after reset
+    success = torch.zeros(n, 1, dtype=torch.bool)
+    success[[3, 5], 0] = True  # episode 0's last step; episode 1's second step
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    done[[3, 7, 11], 0] = True
+    test = TensorDict(
+        {
+            "achieved_goal": achieved,
+            "desired_goal": desired,
+            ("next", "done"): done,
+            ("next", "is_success"): success,
+        },
+        [n],
+    )
+    scores = utils.evaluation_scores(test, fetch_reward)
+    assert scores == pytest.approx((1 / 3, 2 / 3), abs=1e-12)
+
+
+def test_normaliser_update_uses_relabeled_goals():
     """Goals of the stats: the real goal with prob 1 - ratio, else the achieved goal of a step
     after the drawn one in the same episode (``future``), paired row by row with the drawn
     observations."""
@@ -506,7 +533,7 @@ def test_normaliser_update_uses_relabeled_goals(utils):
 
     observations, goals = Recorder(), Recorder()
     torch.manual_seed(0)
-    utils.update_normalizers((observations, goals), episodes, cfg)
+    recipe_agent.update_normalizers((observations, goals), episodes, cfg)
     obs, goal = observations.seen, goals.seen
     assert obs.shape == (E * T, 10) and goal.shape == (E * T, 3)
     real = goal[:, 0] == -100
@@ -517,7 +544,7 @@ def test_normaliser_update_uses_relabeled_goals(utils):
     assert (goal[~real, 0] == step + 1).any() and (goal[~real, 0] == T).any()  # both ends
 
 
-def test_every_preset_composes_and_matches_the_energy_preset(utils):
+def test_every_preset_composes_and_matches_the_energy_preset():
     from torchrl_ebp.presets import energy_preset
 
     for name in utils.presets("env"):
@@ -531,7 +558,7 @@ def test_every_preset_composes_and_matches_the_energy_preset(utils):
         assert cfg.env.gamma == pytest.approx(1 - 1 / cfg.env.horizon)
 
 
-def test_every_preset_reward_is_a_plain_partial_with_its_thresholds(utils):
+def test_every_preset_reward_is_a_plain_partial_with_its_thresholds():
     """``make_reward_fn``: a plain ``functools.partial`` (no per-call Hydra policy check) of the
     preset's function and keywords, scoring like the config's own Hydra partial."""
     import functools
@@ -578,7 +605,7 @@ def test_running_normalizer_matches_the_baselines_normalizer():
     assert not list(norm.parameters())
 
 
-def test_energy_td_correlation_is_logged_on_request(tmp_path, utils):
+def test_energy_td_correlation_is_logged_on_request(tmp_path):
     """``analysis.energy_td_every=1`` logs the paper's Fig. 5 statistic every epoch; the last
     value is that of the checkpoint's learner and buffer, recomputed here."""
     from torchrl_ebp.analysis import energy_td_correlation
@@ -592,12 +619,12 @@ def test_energy_td_correlation_is_logged_on_request(tmp_path, utils):
 
     cfg = OmegaConf.load(run_dir / "config.yaml")
     env = utils.env_maker(cfg.env)()
-    actor, critic, _, _ = utils.make_agent(cfg, env, torch.device("cpu"))
-    loss, _ = utils.make_loss(cfg, actor, critic, utils.max_action(env))
+    actor, critic, _, _ = recipe_agent.make_agent(cfg, env, torch.device("cpu"))
+    loss, _ = recipe_agent.make_loss(cfg, actor, critic, recipe_agent.max_action(env))
     env.close()
     rb = utils.make_replay_buffer(cfg, utils.make_reward_fn(cfg.env))
-    utils.load_checkpoint(
-        run_dir, checkpoint(run_dir), loss, utils.make_optimizers(cfg, actor, critic), rb
+    checkpoints.load_checkpoint(
+        run_dir, checkpoint(run_dir), loss, recipe_agent.make_optimizers(cfg, actor, critic), rb
     )
     draw = torch.Generator().manual_seed(cfg.seed + 1)  # the recipe's draw at epoch 2
     again = energy_td_correlation(

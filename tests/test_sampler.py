@@ -647,3 +647,23 @@ def test_the_old_per_name_still_works_and_warns(make_frames, reward_fn):
     rb = _rb(old, 40)
     rb.extend(make_frames([[5, 5]]))
     assert rb.sample(8)["priority_weight"].shape == (8,)
+
+
+@pytest.mark.parametrize("arm", ["ebp", "uniform", "per"])
+def test_trajectory_energies_are_the_stored_last_step_energies_of_the_intact_ones(
+    make_frames, reward_fn, arm
+):
+    """Capacity 12; episodes of 5, 3 and 6 frames (ids 0-2, written as 8 + 6), then 2 frames
+    of a 4-frame episode (id 3). Frames 12-13 lap onto slots 0-1, so episode 0 is broken, episode 3 is still
+    open: only 1 and 2 count, each with the energy stored at its last step (t = 2 and 5), for
+    every arm (the uniform one never reads energies on writes)."""
+    rb = _rb(_arms(reward_fn, 12)[arm](), capacity=12)
+    assert rb.sampler.trajectory_energies(rb.storage).numel() == 0
+    first = make_frames([[5, 3, 6]])
+    for frames in (first[:8], first[8:], make_frames([[4]], first_id=3)[:2]):
+        traj, step = frames["achieved_goal"][:, 0], frames["step"].double()
+        frames["next", "trajectory_energy"] = (0.5 * (10 * traj + step) + 0.125).unsqueeze(-1)
+        rb.extend(frames)
+    energies = rb.sampler.trajectory_energies(rb.storage)
+    assert energies.dtype == torch.float64
+    assert sorted(energies.tolist()) == [0.5 * 12 + 0.125, 0.5 * 25 + 0.125]

@@ -29,6 +29,7 @@ from torchrl_ebp import EnergyPrioritizedSampler
 from torchrl_ebp.rewards import fetch_reward
 
 sys.path.insert(0, str(ROOT / "recipes"))
+import agent as recipe_agent  # noqa: E402
 import utils  # noqa: E402
 import workers  # noqa: E402
 
@@ -57,7 +58,7 @@ def config(*overrides: str):
 
 def collector_for(cfg, deterministic: bool):
     env = utils.make_env(cfg.env)
-    actor, _, exploration, _ = utils.make_agent(cfg, env, torch.device("cpu"))
+    actor, _, exploration, _ = recipe_agent.make_agent(cfg, env, torch.device("cpu"))
     env.close()
     policy = actor if deterministic else exploration
     collector = workers.make_collector(
@@ -226,7 +227,7 @@ def test_ray_workers_that_do_not_fit_the_cluster_fail_instead_of_waiting(ray_clu
 def test_ray_backend_refuses_a_learner_off_the_cpu():
     cfg = config("collector.backend=ray")
     env = utils.make_env(cfg.env)
-    actor, *_ = utils.make_agent(cfg, env, torch.device("cpu"))
+    actor, *_ = recipe_agent.make_agent(cfg, env, torch.device("cpu"))
     env.close()
     with pytest.raises(ValueError, match="needs the learner on the CPU"):
         workers.make_collector(

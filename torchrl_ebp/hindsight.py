@@ -481,6 +481,19 @@ class _Hindsight:
         self._flush()
         return self._index
 
+    def trajectory_energies(self, storage: Storage) -> torch.Tensor:
+        """``[M]`` float64: ``energy_key`` at the last step of every sampleable trajectory
+        (complete and intact), in record-row order, read from ``storage``; empty before the
+        first write. What the buffer holds, for any arm: the uniform sampler reads the key
+        here only (``O(M)``, e.g. once an epoch for logging), never on writes."""
+        traj_index = self.trajectory_index
+        if traj_index is None:
+            return torch.zeros(0, dtype=torch.float64)
+        rows = traj_index.sampleable()
+        last = traj_index.record_slots[rows, traj_index.length[rows] - 1]
+        column = _per_step(_storage_table(storage), self.energy_key, _ENERGY_HINT)
+        return column.reshape(-1).index_select(0, last.to(column.device)).double()
+
     # ---- checkpointing ----------------------------------------------------------------------
     def _hindsight_state(self) -> dict[str, Any]:
         self._flush()

@@ -1,0 +1,271 @@
+"""The DDPG + HER learner of ``ddpg_her_ebp.py``: actor and critic with their normalisers,
+the normaliser update, the clipped-target DDPG loss and its optimiser (the HER baselines' tricks
+on TorchRL's ``DDPGLoss``; ``docs/recipe.md``)."""
+
+from __future__ import annotations
+
+import quiet  # noqa: F401  (first: silences gymnasium-robotics' and TorchRL's start-up lines)
+
+# isort: split
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.envs import TransformedEnv
+from torchrl.modules import MLP, AdditiveGaussianModule, EGreedyModule, TanhModule, ValueOperator
+from torchrl.objectives import DDPGLoss, SoftUpdate, group_optimizers
+from torchrl.objectives.utils import ValueEstimators
+from torchrl.objectives.value import TD0Estimator
+
+from torchrl_ebp.her import goal_steps, uniforms
+from torchrl_ebp.normalizers import RunningNormalizer
+from torchrl_ebp.trajectories import episode_starts
+
+
+class Rescale(nn.Module):
+    """``x / scale``: the critic reads actions in [-1, 1], as the baselines feed ``u / max_u``."""
+
+    def __init__(self, scale: float):
+        super().__init__()
+        self.scale = scale
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x / self.scale
+
+
+def make_mlp(in_features: int, out_features: int, cfg: DictConfig) -> MLP:
+    """ReLU MLP with Glorot-uniform weights and zero biases (TF's dense layers in the baselines)."""
+    mlp = MLP(
+        in_features=in_features,
+        out_features=out_features,
+        num_cells=list(cfg.network.hidden),
+        activation_class=nn.ReLU,
+    )
+    for layer in mlp.modules():
+        if isinstance(layer, nn.Linear):
+            nn.init.xavier_uniform_(layer.weight)
+            nn.init.zeros_(layer.bias)
+    return mlp
+
+
+def max_action(env: TransformedEnv) -> float:
+    """``max_u`` of an action space ``[-max_u, max_u]^A`` (the baselines assume that shape)."""
+    low, high = env.action_spec_unbatched.space.low, env.action_spec_unbatched.space.high
+    max_u = float(high.max())
+    if not (torch.all(high == max_u) and torch.all(low == -max_u)):
+        raise ValueError(
+            f"the action space must be [-max_u, max_u] in every dimension; got [{low}, {high}]."
+        )
+    return max_u
+
+
+def make_agent(cfg: DictConfig, env: TransformedEnv, device: torch.device):
+    """Actor, critic and the exploration policy, all reading raw ``observation``/``desired_goal``.
+
+    - actor  ``π(o, g) = max_u·tanh(MLP([ô, ĝ]))``: ``[B, O], [B, G] -> action [B, A]``;
+    - critic ``Q(o, g, a) = MLP([ô, ĝ, a/max_u])``: ``-> state_action_value [B, 1]``;
+    - exploration: ``π + N(0, (noise_eps·max_u)²)`` clipped to the action bounds, then with
+      probability ``random_eps`` a uniform random action (``EGreedyModule`` on a continuous spec).
+
+    ``ô``, ``ĝ`` are :class:`~torchrl_ebp.normalizers.RunningNormalizer` outputs; the two
+    normalisers are shared by actor and critic (and, through the loss, their targets).
+
+    Returns:
+        ``actor, critic, exploration_policy, (obs_normalizer, goal_normalizer)``.
+    """
+    action_spec, max_u = env.action_spec_unbatched, max_action(env)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    goal_dim = env.observation_spec["desired_goal"].shape[-1]
+    action_dim = action_spec.shape[-1]
+    norm = dict(
+        eps=cfg.normalizer.eps,
+        clip_range=cfg.normalizer.clip_range,
+        clip_input=cfg.normalizer.clip_obs,
+    )
+    obs_normalizer, goal_normalizer = (
+        RunningNormalizer(obs_dim, **norm),
+        RunningNormalizer(goal_dim, **norm),
+    )
+    normalize = [
+        TensorDictModule(obs_normalizer, in_keys=["observation"], out_keys=["observation_norm"]),
+        TensorDictModule(goal_normalizer, in_keys=["desired_goal"], out_keys=["desired_goal_norm"]),
+    ]
+    actor = TensorDictSequential(
+        *normalize,
+        TensorDictModule(
+            make_mlp(obs_dim + goal_dim, action_dim, cfg),
+            in_keys=["observation_norm", "desired_goal_norm"],
+            out_keys=["action_param"],
+        ),
+        TanhModule(in_keys=["action_param"], out_keys=["action"], spec=action_spec),
+        selected_out_keys=["action"],
+    ).to(device)
+    critic = TensorDictSequential(
+        *normalize,
+        TensorDictModule(Rescale(max_u), in_keys=["action"], out_keys=["action_rescaled"]),
+        ValueOperator(
+            make_mlp(obs_dim + goal_dim + action_dim, 1, cfg),
+            in_keys=["observation_norm", "desired_goal_norm", "action_rescaled"],
+            out_keys=["state_action_value"],
+        ),
+        selected_out_keys=["state_action_value"],
+    ).to(device)
+    exploration_policy = TensorDictSequential(
+        actor,
+        AdditiveGaussianModule(
+            action_spec.to(device),
+            sigma_init=1.0,
+            sigma_end=1.0,
+            std=cfg.exploration.noise_eps * max_u,
+            device=device,
+        ),
+        EGreedyModule(
+            action_spec,
+            eps_init=float(cfg.exploration.random_eps),
+            eps_end=float(cfg.exploration.random_eps),
+            device=device,
+        ),
+    )
+    return actor, critic, exploration_policy, (obs_normalizer, goal_normalizer)
+
+
+@torch.no_grad()
+def update_normalizers(normalizers, episodes: TensorDictBase, cfg: DictConfig) -> None:
+    """Adds the relabeled transitions of new episodes to the obs and goal statistics.
+
+    As ``store_episode`` in the authors' ``baselines/her/ddpg.py``: ``E·T`` transitions are
+    drawn uniformly with replacement from the ``[E·T]`` new episodes, their goals relabeled
+    with the training strategy and ratio (``"random"`` draws its goals from the new episodes),
+    and ``observation`` and the relabeled ``desired_goal`` update the normalisers.
+    """
+    obs_normalizer, goal_normalizer = normalizers
+    done = episodes["next", "done"].reshape(-1)
+    n = done.numel()
+    first = episode_starts(done)
+    rows = torch.arange(n)
+    start = torch.cummax(
+        torch.where(first, rows, 0), 0
+    ).values  # [n] first row of each row's episode
+    end = torch.flip(torch.cummin(torch.flip(torch.where(done, rows, n), (0,)), 0).values, (0,))
+    drawn = torch.randint(n, (n,))
+    step, length = drawn - start[drawn], (end - start + 1)[drawn]
+    coin, uniform = uniforms((2, n))
+    if cfg.her.strategy == "random":
+        source = torch.randint(n, (n,))
+    else:
+        source = start[drawn] + goal_steps(step, length, cfg.her.strategy, uniform)
+    goal = torch.where(
+        (coin < cfg.her.ratio).unsqueeze(-1),
+        episodes["next", "achieved_goal"][source],
+        episodes["desired_goal"][drawn],
+    )
+    obs_normalizer.update(episodes["observation"][drawn])
+    goal_normalizer.update(goal)
+
+
+# ====================================================================
+# Loss
+# ----
+
+
+class ClippedTD0Estimator(TD0Estimator):
+    """TD(0) target ``r + γ·Q'(s', π'(s'))`` clipped to ``[clip_min, clip_max]``.
+
+    The HER baselines clip the critic target to ``[-1/(1-γ), 0]``, the range of returns of
+    rewards in {-1, 0}. TorchRL's estimators do not clip; overriding ``value_estimate`` keeps
+    the rest of ``TD0Estimator`` (keys, target params, terminal masking) as it is.
+    """
+
+    def __init__(self, *, clip_min: float, clip_max: float, **kwargs):
+        super().__init__(**kwargs)
+        self.clip_min, self.clip_max = clip_min, clip_max
+
+    def value_estimate(self, tensordict, target_params=None, next_value=None, **kwargs):
+        target = super().value_estimate(
+            tensordict, target_params=target_params, next_value=next_value, **kwargs
+        )
+        return target.clamp(self.clip_min, self.clip_max)
+
+
+class HERDDPGLoss(DDPGLoss):
+    """``DDPGLoss`` with the three differences of the DDPG in the HER baselines.
+
+    1. The critic target is clipped to ``[-1/(1-γ), 0]``: :meth:`make_value_estimator` installs
+       a :class:`ClippedTD0Estimator` (still called as ``loss.make_value_estimator(gamma=γ)``).
+    2. The actor loss is ``-mean Q(s, π(s)) + action_l2·mean((π(s)/max_u)²)``.
+       ``DDPGLoss.loss_actor`` does not expose the action, so it is rewritten (same steps).
+    3. PER's importance weights ``w`` weight the critic loss only, as ``mean(w·δ²)`` like the
+       authors' PER code (TorchRL's weighted mean is ``Σ w·δ² / Σ w``); the actor loss ignores them.
+    4. The target networks read the online networks' buffers, i.e. the normaliser statistics,
+       as the baselines' target networks share the online ``o_stats``/``g_stats``.
+       ``SoftUpdate`` averages parameters only, so unshared target buffers would keep their
+       initial values for ever.
+
+    Output keys: those of ``DDPGLoss`` plus ``action_penalty`` (the penalty before its
+    factor; no ``loss_`` prefix: summing every ``loss_*`` key, TorchRL's idiom, counts it once).
+    """
+
+    def __init__(
+        self, actor_network, value_network, *, action_l2: float, max_action: float, **kwargs
+    ):
+        super().__init__(actor_network, value_network, delay_actor=True, delay_value=True, **kwargs)
+        self.action_l2, self.max_action = action_l2, max_action
+        for name in ("actor_network", "value_network"):
+            online, target = getattr(self, f"{name}_params"), self._modules[f"target_{name}_params"]
+            for key, value in online.items(include_nested=True, leaves_only=True):
+                if not isinstance(value, nn.Parameter):
+                    target.set(key, value)
+
+    def make_value_estimator(self, value_type=None, **hyperparams):
+        if value_type not in (None, ValueEstimators.TD0):
+            raise NotImplementedError(
+                f"{type(self).__name__} clips TD(0) targets only; got {value_type}."
+            )
+        gamma = hyperparams["gamma"]
+        estimator = ClippedTD0Estimator(
+            value_network=self.actor_critic,
+            clip_min=-1.0 / (1.0 - gamma),
+            clip_max=0.0,
+            **hyperparams,
+        )
+        super().make_value_estimator(estimator)
+        self._forward_value_estimator_keys()
+        return self
+
+    def _reduce_loss(self, loss, tensordict=None, *, mask=None, reduction=None, weights=None):
+        if weights is None:
+            return super()._reduce_loss(loss, tensordict, mask=mask, reduction=reduction)
+        return (loss * weights).mean()
+
+    def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        td = tensordict.select(
+            *self.actor_in_keys, *self.value_exclusive_keys, strict=False
+        ).detach()
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            td = self.actor_network(td)
+        action = td.get(self.actor_network.out_keys[0])
+        with self._cached_detached_value_params.to_module(
+            self.value_network, preserve_module_state=False
+        ):
+            td = self.value_network(td)
+        penalty = (action / self.max_action).pow(2).mean()
+        loss = -td.get(self.tensor_keys.state_action_value).mean() + self.action_l2 * penalty
+        return loss, {"action_penalty": penalty.detach()}
+
+
+def make_loss(cfg: DictConfig, actor, critic, max_action: float):
+    """``HERDDPGLoss`` with ``γ`` of the env preset, and its ``SoftUpdate`` (polyak)."""
+    loss = HERDDPGLoss(actor, critic, action_l2=cfg.optim.action_l2, max_action=max_action)
+    loss.make_value_estimator(gamma=cfg.env.gamma)
+    return loss, SoftUpdate(loss, eps=cfg.optim.polyak)
+
+
+def make_optimizers(cfg: DictConfig, actor, critic) -> torch.optim.Optimizer:
+    """Adam on the actor's and on the critic's parameters (the normaliser buffers are not
+    trained), as one optimizer (``group_optimizers``): one ``zero_grad`` and one fused step per
+    update."""
+    return group_optimizers(
+        torch.optim.Adam(actor.parameters(), lr=cfg.optim.actor_lr, fused=True),
+        torch.optim.Adam(critic.parameters(), lr=cfg.optim.critic_lr, fused=True),
+    )
