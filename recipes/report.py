@@ -41,6 +41,7 @@ from report_stats import LABELS  # noqa: E402  (numpy only; rliable is imported 
 
 ARMS = ("uniform", "ebp", "per")
 LAST = 5  # epochs averaged in "success, last 5 epochs"
+AT_RESET = "test/success_at_reset"  # the test episodes that start solved
 
 
 def load_runs(env_dir: Path, epochs: int | None = None) -> dict[str, list[dict]]:
@@ -65,10 +66,13 @@ def load_runs(env_dir: Path, epochs: int | None = None) -> dict[str, list[dict]]
             "success": success,
             "epoch_s": np.diff(wall, prepend=0.0),
         }
-        try:
-            run["energy_td_r"] = read_scalar(seed_dir, "analysis/energy_td_r")
-        except FileNotFoundError:
-            pass
+        for key, metric in (("energy_td_r", "analysis/energy_td_r"), ("at_reset", AT_RESET)):
+            try:
+                run[key] = read_scalar(seed_dir, metric)
+            except FileNotFoundError:  # logged on request / by runs since 2026-12-15
+                continue
+            at = run[key][0] <= steps[-1]  # within the compared epochs
+            run[key] = (run[key][0][at], run[key][1][at])
         runs.setdefault(seed_dir.parent.name, []).append(run)
     return runs
 
@@ -119,10 +123,10 @@ def report_env(
         f"final success ({base_final:.3f}) / env steps for the arm to reach it"
         + (" (undefined while that is 0)." if not base_final > 0 else "."),
         "",
-        f"| arm | seeds (status) | final success | success, last {LAST} epochs | best success | "
-        "success @ equal steps | "
+        f"| arm | seeds (status) | final success | success, last {LAST} epochs | "
+        f"starting solved, last {LAST} | best success | success @ equal steps | "
         "sample efficiency vs HER | s / epoch | epoch time vs HER | energy-TD r |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for arm in arms:
         grid, mean, std = curves[arm]
@@ -140,11 +144,15 @@ def report_env(
         statuses = ", ".join(f"{run['seed']} {run['status']}" for run in runs[arm])
         r_values = [run["energy_td_r"][1] for run in runs[arm] if "energy_td_r" in run]
         r = f"{np.mean([v[len(v) // 2] for v in r_values]):.2f}" if r_values else "–"
+        solved = [r["at_reset"][1][-LAST:] for r in runs[arm] if "at_reset" in r]
+        solved = [values.mean() for values in solved if values.size]
+        solved = f"{np.mean(solved):.3f} ({len(solved)} runs)" if solved else "–"
         cells = [
             LABELS.get(arm, arm),
             f"{len(runs[arm])} ({statuses})",
             f"{mean[-1]:.3f} ± {std[-1]:.3f} @ {grid[-1]:.0f}",
             f"{np.mean(last):.3f} ± {np.std(last):.3f}",
+            solved,
             f"{best:.3f}",
             f"{np.mean(at_common):.3f} ± {np.std(at_common):.3f}",
             efficiency,

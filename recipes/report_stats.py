@@ -33,6 +33,13 @@ def score_matrix(runs: list[dict], grid: np.ndarray) -> np.ndarray:
     return scores
 
 
+def iqm_per_budget(scores: np.ndarray) -> np.ndarray:
+    """``[budgets]``: the IQM over runs of ``scores`` ``[runs, 1, budgets]`` at each budget."""
+    from rliable import metrics
+
+    return np.array([metrics.aggregate_iqm(scores[..., k]) for k in range(scores.shape[-1])])
+
+
 def _first_reach(curve: np.ndarray, grid: np.ndarray, level: float) -> float:
     """The first budget of ``grid`` where ``curve`` >= ``level``; ``2 × grid[-1]`` (a finite
     "not reached", so that bootstrap percentiles stay defined) where it never is."""
@@ -54,9 +61,6 @@ def arm_stats(
     budgets = [b for b in budgets if b <= common] or [common]
     curves = {arm: score_matrix(arm_runs, grid) for arm, arm_runs in runs.items()}
     at = {arm: curves[arm][:, :, np.searchsorted(grid, budgets)] for arm in runs}
-
-    def iqm_per_budget(scores):
-        return np.array([metrics.aggregate_iqm(scores[..., k]) for k in range(scores.shape[-1])])
 
     np.random.seed(seed)  # rliable's bootstrap draws from numpy's global generator
     point, ci = rly.get_interval_estimates(at, iqm_per_budget, reps=reps)
@@ -90,6 +94,15 @@ def _fmt(value: float, last: float) -> str:
     return f"> {last:.0f}" if value > last else f"{value:.0f}"
 
 
+def _ratio(her: float, arm: float, grid: np.ndarray) -> str:
+    """HER's steps / the arm's steps to a level: ``> x`` where HER never reached it (its steps
+    are at least the last budget), undefined where the arm did not."""
+    last = float(grid[-1])
+    if arm > last:
+        return "undefined (arm not reached)"
+    return f"> {last / arm:.2f}×" if her > last else f"{her / arm:.2f}×"
+
+
 def stats_markdown(stats: dict, env: str) -> str:
     budgets, grid = stats["_budgets"], stats["_grid"]
     arms = [a for a in stats if not a.startswith("_")]  # "_grid", ... are not arms
@@ -119,6 +132,15 @@ def stats_markdown(stats: dict, env: str) -> str:
             + " | ".join(cells)
             + " |"
         )
+    if "uniform" in arms and len(arms) > 1:
+        lines += ["", f"Sample efficiency, steps of HER / steps of the arm to IQM {LEVELS}: "]
+        for arm in (a for a in arms if a != "uniform"):
+            ratios = [
+                _ratio(stats["uniform"]["reach"][lv][0], stats[arm]["reach"][lv][0], grid)
+                for lv in LEVELS
+            ]
+            lines[-1] += f"{LABELS.get(arm, arm)} {' and '.join(ratios)}; "
+        lines[-1] = lines[-1].rstrip("; ") + "."
     improve = [a for a in arms if stats[a]["p_improve"]]
     if improve:
         lines += [
@@ -138,16 +160,12 @@ def plot_stats(stats: dict, env: str, path: Path) -> None:
     """IQM curves with their CI bands (left) and performance profiles at the largest budget."""
     import matplotlib.pyplot as plt
     from rliable import library as rly
-    from rliable import metrics
 
     grid, curves = stats["_grid"], stats["_curves"]
     arms = [a for a in stats if not a.startswith("_")]
 
-    def iqm_curve(scores):
-        return np.array([metrics.aggregate_iqm(scores[..., k]) for k in range(scores.shape[-1])])
-
     np.random.seed(1)
-    point, ci = rly.get_interval_estimates(curves, iqm_curve, reps=500)
+    point, ci = rly.get_interval_estimates(curves, iqm_per_budget, reps=500)
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
     for arm in arms:
         left.plot(grid, point[arm], label=LABELS.get(arm, arm))
