@@ -1,19 +1,13 @@
 """DDPG + HER on plain tensors (no TorchRL): the floor ``training_overhead.py`` measures the
-recipe against. CleanRL-style, every hyperparameter is the recipe's (SPEC §4):
-
-- a cycle: ``episodes`` episodes with exploration (Gaussian ``noise_eps·max_u``, clipped, then a
-  uniform random action with probability ``random_eps``), stored as whole episodes; the obs and
-  goal normalisers updated from ``E·T`` relabeled transitions of them; ``batches`` updates of
-  ``batch_size``; one polyak update of the targets;
-- HER ``future`` with ratio 0.8: a uniform episode and step ``t``, the goal replaced with
-  probability 0.8 by the achieved goal of a uniform step in ``(t, T]``; the reward recomputed
-  from ``("next", "achieved_goal")`` as Fetch's ``-(|ag' - g| > 0.05)``;
-- actor ``max_u·tanh(MLP([ô, ĝ]))``, critic ``MLP([ô, ĝ, u/max_u])`` (3×256 ReLU, Glorot
-  weights), the target clipped to ``[-1/(1-γ), 0]``, the actor loss
-  ``-Q + action_l2·mean((π/max_u)²)``, Adam, polyak 0.95.
+recipe against. CleanRL-style, every hyperparameter is the recipe's (SPEC §4): a cycle of
+``episodes`` exploring episodes, the normaliser update, ``batches`` updates of ``batch_size``
+and one polyak update; HER ``future`` with ratio 0.8; 3×256 ReLU actor and critic, the clipped
+target, the action L2 penalty, Adam, polyak 0.95.
 
 The envs are gymnasium's; ``num_envs > 1`` steps the episodes of a cycle together in one
 ``SyncVectorEnv`` (one policy call a step), as the recipe's batched collection does.
+
+Details: docs/benchmarks.md (The learning loop).
 """
 
 from __future__ import annotations
@@ -49,8 +43,11 @@ class Normalizer:
     """Running mean/std (float64 sums), ``clip((clip(x, ±clip_obs) - mean) / std, ±5)``."""
 
     def __init__(self, size: int, eps=0.01, clip_range=5.0, clip_obs=200.0):
-        self.sum, self.sumsq, self.count = torch.zeros(size, dtype=torch.float64), torch.zeros(
-            size, dtype=torch.float64), 0
+        self.sum, self.sumsq, self.count = (
+            torch.zeros(size, dtype=torch.float64),
+            torch.zeros(size, dtype=torch.float64),
+            0,
+        )
         self.mean, self.std = torch.zeros(size), torch.ones(size)
         self.eps, self.clip_range, self.clip_obs = eps, clip_range, clip_obs
 
@@ -72,16 +69,35 @@ class BareDDPGHER:
     """One learner and its envs; :meth:`cycle`, :meth:`test` and :meth:`checkpoint` are
     timed by the caller (``self.times`` gets collect/sample/update seconds per cycle)."""
 
-    def __init__(self, env_id: str, *, seed: int, episodes: int, batches: int, batch_size: int,
-                 buffer_size: int, gamma: float, horizon: int, num_envs: int = 1,
-                 eval_episodes: int = 10, noise_eps=0.2, random_eps=0.3, her_ratio=0.8,
-                 lr=1e-3, polyak=0.95, action_l2=1.0, threshold=0.05, seeding="episode"):
+    def __init__(
+        self,
+        env_id: str,
+        *,
+        seed: int,
+        episodes: int,
+        batches: int,
+        batch_size: int,
+        buffer_size: int,
+        gamma: float,
+        horizon: int,
+        num_envs: int = 1,
+        eval_episodes: int = 10,
+        noise_eps=0.2,
+        random_eps=0.3,
+        her_ratio=0.8,
+        lr=1e-3,
+        polyak=0.95,
+        action_l2=1.0,
+        threshold=0.05,
+        seeding="episode",
+    ):
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.num_envs = num_envs
         self.envs = gymnasium.vector.SyncVectorEnv([lambda: gymnasium.make(env_id)] * num_envs)
         self.eval_envs = gymnasium.vector.SyncVectorEnv(
-            [lambda: gymnasium.make(env_id)] * (eval_episodes if num_envs > 1 else 1))
+            [lambda: gymnasium.make(env_id)] * (eval_episodes if num_envs > 1 else 1)
+        )
         space = self.envs.single_observation_space
         self.O, self.G = space["observation"].shape[0], space["desired_goal"].shape[0]
         self.A = self.envs.single_action_space.shape[0]
@@ -94,7 +110,11 @@ class BareDDPGHER:
         self.seeding, self.env_steps, self.tests = seeding, 0, 0
         self.gamma, self.noise_eps, self.random_eps = gamma, noise_eps, random_eps
         self.her_ratio, self.polyak, self.action_l2, self.threshold = (
-            her_ratio, polyak, action_l2, threshold)
+            her_ratio,
+            polyak,
+            action_l2,
+            threshold,
+        )
         self.size = buffer_size // horizon  # whole episodes
         self.obs = torch.zeros(self.size, horizon + 1, self.O)
         self.ag = torch.zeros(self.size, horizon + 1, self.G)
@@ -120,8 +140,9 @@ class BareDDPGHER:
     def act(self, o, g, explore: bool) -> np.ndarray:
         u = self.pi(self.actor, o, g)
         if explore:
-            u = (u + self.noise_eps * self.max_u * torch.randn_like(u)).clamp(-self.max_u,
-                                                                              self.max_u)
+            u = (u + self.noise_eps * self.max_u * torch.randn_like(u)).clamp(
+                -self.max_u, self.max_u
+            )
             random = torch.rand(u.shape[0], 1) < self.random_eps
             u = torch.where(random, torch.empty_like(u).uniform_(-self.max_u, self.max_u), u)
         return u.numpy()
@@ -141,8 +162,11 @@ class BareDDPGHER:
             obs, ag, g, u = [ob["observation"]], [ob["achieved_goal"]], [], []
             for _ in range(self.T):
                 g.append(ob["desired_goal"])
-                action = self.act(torch.from_numpy(ob["observation"]).float(),
-                                  torch.from_numpy(ob["desired_goal"]).float(), explore)
+                action = self.act(
+                    torch.from_numpy(ob["observation"]).float(),
+                    torch.from_numpy(ob["desired_goal"]).float(),
+                    explore,
+                )
                 ob, _, _, _, info = envs.step(action)
                 obs.append(ob["observation"])
                 ag.append(ob["achieved_goal"])
@@ -193,8 +217,10 @@ class BareDDPGHER:
         critic_loss = (self.q(self.critic, b["o"], b["g"], b["u"]) - y).pow(2).mean()
         pi = self.pi(self.actor, b["o"], b["g"])
         self.critic.requires_grad_(False)
-        actor_loss = (-self.q(self.critic, b["o"], b["g"], pi).mean()
-                      + self.action_l2 * (pi / self.max_u).pow(2).mean())
+        actor_loss = (
+            -self.q(self.critic, b["o"], b["g"], pi).mean()
+            + self.action_l2 * (pi / self.max_u).pow(2).mean()
+        )
         self.critic.requires_grad_(True)
         self.actor_opt.zero_grad()
         self.critic_opt.zero_grad()
@@ -237,10 +263,13 @@ class BareDDPGHER:
         n = min(self.stored, self.size)
         state = dict(
             {name: getattr(self, name).state_dict() for name in self.NETS},
-            norm=[vars(self.o_norm), vars(self.g_norm)], stored=self.stored, resets=self.resets,
+            norm=[vars(self.o_norm), vars(self.g_norm)],
+            stored=self.stored,
+            resets=self.resets,
             counters=dict(env_steps=self.env_steps, tests=self.tests),
             buffer={k: getattr(self, k)[:n] for k in ("obs", "ag", "g", "u")},
-            rng=dict(torch=torch.get_rng_state(), numpy=self.rng.bit_generator.state), **extra,
+            rng=dict(torch=torch.get_rng_state(), numpy=self.rng.bit_generator.state),
+            **extra,
         )
         torch.save(state, path.with_suffix(".tmp"))
         path.with_suffix(".tmp").replace(path)
@@ -277,8 +306,14 @@ def learn(args) -> None:
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     learner = BareDDPGHER(
-        args.env, seed=args.seed, episodes=args.episodes, batches=args.batches,
-        batch_size=256, buffer_size=1_000_000, gamma=1 - 1 / 50, horizon=50,
+        args.env,
+        seed=args.seed,
+        episodes=args.episodes,
+        batches=args.batches,
+        batch_size=256,
+        buffer_size=1_000_000,
+        gamma=1 - 1 / 50,
+        horizon=50,
         seeding=args.seeding,
     )
     epoch, elapsed = 0, 0.0
@@ -298,16 +333,23 @@ def learn(args) -> None:
         success = learner.test()
         epoch += 1
         steps = epoch * steps_per_epoch
-        for name, value in (("test/success", success), ("time/wall", time.perf_counter() - start),
-                            ("progress/epoch", epoch)):
+        for name, value in (
+            ("test/success", success),
+            ("time/wall", time.perf_counter() - start),
+            ("progress/epoch", epoch),
+        ):
             path = out / "scalars" / f"{name}.csv"
             path.parent.mkdir(parents=True, exist_ok=True)
             with path.open("a") as f:
                 f.write(f"{steps},{float(value)}\n")
-        learner.checkpoint(out / "checkpoint.pt", epoch=epoch, env_steps=steps,
-                           elapsed=time.perf_counter() - start)
-        print(f"epoch={epoch} steps={steps} success={success:.3f} "
-              f"wall={time.perf_counter() - start:.0f}s", flush=True)
+        learner.checkpoint(
+            out / "checkpoint.pt", epoch=epoch, env_steps=steps, elapsed=time.perf_counter() - start
+        )
+        print(
+            f"epoch={epoch} steps={steps} success={success:.3f} "
+            f"wall={time.perf_counter() - start:.0f}s",
+            flush=True,
+        )
     learner.close()
 
 
@@ -322,7 +364,11 @@ if __name__ == "__main__":
     parser.add_argument("--episodes", type=int, default=2, help="episodes per cycle")
     parser.add_argument("--batches", type=int, default=40, help="updates per cycle")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--seeding", choices=("episode", "recipe"), default="episode",
-                        help="env resets: each seeded, or the recipe's one seeded reset a batch")
+    parser.add_argument(
+        "--seeding",
+        choices=("episode", "recipe"),
+        default="episode",
+        help="env resets: each seeded, or the recipe's one seeded reset a batch",
+    )
     parser.add_argument("--out", required=True, help="logs and checkpoint.pt")
     learn(parser.parse_args())

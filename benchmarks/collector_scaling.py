@@ -6,19 +6,12 @@ Usage::
     .venv/bin/python benchmarks/collector_scaling.py                 # FetchPush, 20 timed cycles
     .venv/bin/python benchmarks/collector_scaling.py --quick --out /tmp/bench   # CI smoke size
 
-Setups (all alive in one process run, the recipe's untrained exploration policy, CPU):
-
-- ``local_1``: ``Collector`` over one env in this process (``collector.num_workers=1``);
-- ``local_2``: ``MultiSyncCollector``, one env per worker process (``collector.num_workers=2``);
-- ``parallel_env_2``: one ``Collector`` over ``ParallelEnv(2)`` (the alternative the recipe
-  could have used for ``num_workers=2``);
-- ``ray_1``, ``ray_2``: ``RayCollector`` actors on a local Ray instance
-  (``collector.backend=ray``), when Ray is installed.
-
-A cycle is the recipe's collection step, ``workers.collect``: weights sent to the workers,
-seeded reset, ``episodes_per_cycle`` whole episodes per worker. Cycles are interleaved round
-robin over the setups (the first rotating each cycle), after one untimed warm-up cycle each;
+Setups: ``local_1`` (``Collector``), ``local_2`` (``MultiSyncCollector``), ``parallel_env_2``
+(``Collector`` over ``ParallelEnv(2)``), ``ray_1`` and ``ray_2`` (``RayCollector``, when Ray is
+installed). A cycle is the recipe's ``workers.collect``, interleaved round robin over the setups;
 env steps/s = env steps of a cycle / its median time. Speed is reported, never asserted.
+
+Details: docs/benchmarks.md (Collection with 1 and 2 workers).
 """
 
 from __future__ import annotations

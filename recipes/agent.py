@@ -7,6 +7,10 @@ from __future__ import annotations
 import quiet  # noqa: F401  (first: silences gymnasium-robotics' and TorchRL's start-up lines)
 
 # isort: split
+# then: it checks MuJoCo before torchrl imports it (an install or GL problem gets a hint)
+import torchrl_ebp.envs  # noqa: F401
+
+# isort: split
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
