@@ -6,19 +6,12 @@
     python recipes/experiments.py --export        # only copy the logs of every run to results/
 
 Each job is ``ddpg_her_ebp.py env=<env> sampler=<arm> seed=<k> epochs=<n>`` with its checkpoints
-in ``runs/<env>/<arm>/seed<k>`` (not committed). At most ``--parallel`` jobs run at once (2 on a
-2-core machine), each with cores // parallel torch threads (`threads=`, unless an override sets
-it). Running this again resumes every unfinished job from its checkpoint (``resume=``), skips
-finished ones and restarts a job that died before its first checkpoint, so nothing is lost when
-a session ends mid-run. Ctrl-C (or SIGTERM) forwards Ctrl-C to the jobs, which checkpoint and
-stop.
+in ``runs/<env>/<arm>/seed<k>``, at most ``--parallel`` at once. Running this again resumes every
+unfinished job; Ctrl-C (or SIGTERM) makes the jobs checkpoint and stop. After every job, and with
+``--export``, the committed part of each run (CSV logs, ``config.yaml``, ``summary.json``) goes to
+``results/<env>/<arm>/seed<k>/``, which ``recipes/report.py`` reads.
 
-After every job, and with ``--export``, the committed part of each run goes to
-``results/<env>/<arm>/seed<k>/``: the CSV logs (``scalars/``), ``config.yaml`` and
-``summary.json`` (status ``finished`` / ``partial`` / ``crashed``, or ``running`` while a job
-runs or after its runner was killed; epochs done, last and best test success, env steps, wall
-time, and every command that ran, recorded as it starts). ``recipes/report.py`` reads only
-those.
+Details: docs/recipe.md (Experiments and report).
 """
 
 from __future__ import annotations

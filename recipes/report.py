@@ -5,23 +5,13 @@
 
 Reads ``results/<env>/<arm>/seed<k>/`` (written by ``recipes/experiments.py``) and writes,
 per env, ``<env>/curves.png`` (test success against env steps, mean ± std over seeds) and
-``<env>/report.md``, and prints the tables:
+``<env>/report.md``, and prints the tables: final, last-5-epochs and best success, success at
+equal env steps, sample efficiency (the paper's measure), wall time per epoch (the paper's
+Table 2) and the energy–TD-error correlation. Every seed that ran is in the means; partial or
+crashed runs are marked. ``--epochs N`` (or ``ENV=N ...`` per env) compares every run over its
+first N epochs.
 
-- final success (the mean curve at the last env-step count every seed of the arm reached,
-  which is given beside it), success over the last 5 epochs (each seed's mean over its last 5
-  test evaluations, then mean ± std over seeds: steadier than one epoch's few test episodes)
-  and best success (mean over seeds of each seed's best);
-- success at equal env steps (the last env-step count every run of the env reached);
-- sample efficiency (the paper's measure): env steps uniform HER needs to reach its final
-  success, divided by the env steps the arm needs to reach it (on the mean curves); undefined
-  ("–") while HER's final success is 0, and "not reached" where the arm never gets there;
-- wall time per epoch and its ratio to uniform HER (the paper's Table 2);
-- Pearson r of trajectory energy vs mean |TD error| where runs logged ``analysis/energy_td_r``.
-
-Every seed that ran is in the means; runs that are partial or crashed are marked. With
-``--epochs N`` every run is compared over its first N epochs (a run that went on longer is cut
-there, and marked); ``--epochs fetch_push=30 hand_egg=10 ...`` gives N per env (every env of
-``results``), as ``recipes/experiments.py --epochs`` does.
+Details (how each table is computed): docs/recipe.md (Experiments and report).
 """
 
 from __future__ import annotations

@@ -4,18 +4,14 @@ Pure tensor functions, batched over any leading dims, CPU or CUDA, float32 or
 float64, differentiable almost everywhere (clip and asin clamp have zero
 gradient where they saturate).
 
-Per state ``s_t`` (the achieved goal, i.e. the object), with position
-``p = s[pos]`` and optional quaternion ``q = s[quat]`` in MuJoCo order (w, x, y, z):
+Per state ``s_t`` (the achieved goal, i.e. the object; position ``s[pos]``, optional
+quaternion ``s[quat]`` in MuJoCo order (w, x, y, z)) the energy is
+``E(t) = w_p E_p + w_k E_k + w_r E_r`` (potential, kinetic, rotational). The
+transition energy is ``e_t = clip(E(t+1) - E(t), 0, E_max)`` and the trajectory
+energy their sum. ``w_k E_k + w_r E_r`` of a state is its *motion energy*, the only
+quantity a streaming computation carries between steps (:func:`energy_step`).
 
-- potential  ``E_p(t) = m g z_t``
-- kinetic    ``E_k(t) = m |p_t - p_{t-1}|^2 / (2 dt^2)``
-- rotational ``E_r(t) = sum_i I_i (Euler_i(t) - Euler_i(t-1))^2 / (2 dt^2)``
-- total      ``E(t) = w_p E_p + w_k E_k + w_r E_r``, with zero velocity before ``s_0``.
-
-The transition energy is ``e_t = clip(E(t+1) - E(t), 0, E_max)`` and the
-trajectory energy their sum. ``w_k E_k + w_r E_r`` of a state is called its
-*motion energy* here: it is the only quantity a streaming computation has to
-carry from one step to the next (see :func:`energy_step`).
+Formulas: docs/method.md (Trajectory energy); API: docs/library.md.
 """
 
 from __future__ import annotations
