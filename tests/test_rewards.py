@@ -227,3 +227,96 @@ def test_fetch_reward_default_threshold_is_five_centimetres():
     goal = torch.tensor([[1.3, 0.7, 0.42]], dtype=torch.float64)
     near, far = goal + 0.049 * direction, goal + 0.051 * direction
     assert fetch_reward(torch.cat([near, far]), goal.expand(2, 3)).tolist() == [0.0, -1.0]
+
+
+def test_goals_of_any_array_type_and_dtype_are_promoted_as_torch_does():
+    """Lists, NumPy arrays and tensors mix; the result has torch's promoted float dtype (float64
+    for float32 with float64, the default float dtype for integers), in either order."""
+    near = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    goal = [[0.03, 0.0, 0.0], [0.0, 0.2, 0.0]]  # 3 cm and 20 cm away
+    f32, f64 = torch.tensor(near, dtype=torch.float32), torch.tensor(goal, dtype=torch.float64)
+    for achieved, desired, dtype in (
+        (f32, f64, torch.float64),
+        (f64, f32, torch.float64),
+        (near, f64, torch.float64),
+        (f32, goal, torch.float32),
+        (np.array(near), np.array(goal, dtype=np.float32), torch.float64),
+    ):
+        reward = fetch_reward(achieved, desired)
+        assert reward.dtype == dtype and reward.tolist() == [0.0, -1.0]
+    ints = fetch_reward(torch.zeros(2, 3, dtype=torch.long), torch.tensor([[0, 0, 0], [0, 1, 0]]))
+    assert ints.dtype == torch.get_default_dtype() and ints.tolist() == [0.0, -1.0]
+
+
+def test_one_goal_is_a_vector_and_a_scalar_is_refused():
+    assert fetch_reward(torch.zeros(3), torch.tensor([0.0, 0.04, 0.0])).shape == ()
+    assert fetch_reward(torch.zeros(3), torch.tensor([0.0, 0.06, 0.0])).item() == -1.0
+    with pytest.raises(ValueError, match="achieved_goal must have a goal dimension, got a scalar"):
+        fetch_reward(torch.tensor(0.0), torch.tensor(0.0))
+
+
+def test_hand_goals_wider_than_seven_are_refused():
+    with pytest.raises(ValueError, match=r"achieved_goal must have last dim 7, got shape \(4, 8\)"):
+        hand_reward()(torch.zeros(4, 8), torch.zeros(4, 8))
+
+
+def test_quaternion_to_euler_equals_gymnasium_robotics_off_the_unit_sphere_and_at_gimbal_lock():
+    """The Pen tasks' ``ignore_z_target_rotation`` path: random quaternions scaled by 0.5-3
+    (quat2euler normalises), and pitch = ±90° (the singular branch), against
+    gymnasium_robotics.utils.rotations.quat2euler."""
+    from gymnasium_robotics.utils import rotations
+
+    from torchrl_ebp.rewards import _quat2euler
+
+    rng = np.random.default_rng(3)
+    quats = rng.normal(size=(64, 4)) * rng.uniform(0.5, 3.0, size=(64, 1))
+    half = np.sqrt(0.5)
+    locked = [
+        rotations.euler2quat(np.array([roll, pitch, 0.3]))
+        for roll in (0.0, 0.7, -1.1)
+        for pitch in (np.pi / 2, -np.pi / 2)
+    ]
+    quats = np.concatenate([quats, np.array(locked), [[half, 0.0, half, 0.0]]])
+    expected = np.stack([rotations.quat2euler(q) for q in quats])
+    np.testing.assert_allclose(_quat2euler(torch.from_numpy(quats)).numpy(), expected, atol=1e-9)
+
+
+def test_rotation_distance_of_a_negated_quaternion_is_two_pi_even_past_minus_one():
+    """q and -q: the cosine rounds to -1.0000001 in float32 for this q; clamped, the distance
+    is 2π (gymnasium-robotics' np.clip), not NaN."""
+    q = torch.tensor(
+        [0.08322855085134506, 0.23528766632080078, -0.9618257284164429, 0.11226803064346313]
+    )
+    assert float((q * -q).sum()) < -1.0  # the case the clamp is for
+    goal = torch.cat([torch.zeros(3), q])
+    negated = torch.cat([torch.zeros(3), -q])
+    _, d_rot = hand_reward(target_position="ignore").goal_distance(goal, negated)
+    assert d_rot.item() == pytest.approx(2 * np.pi, abs=1e-6)
+
+
+def test_a_rotation_distance_equal_to_the_threshold_fails():
+    """Hand compares ``d_rot < rotation_threshold`` (gymnasium-robotics): at the threshold the
+    goal is missed, one float above it is reached."""
+    identity = torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+    turned = torch.tensor(
+        [0.0, 0.0, 0.0, np.cos(0.04), 0.0, 0.0, np.sin(0.04)], dtype=torch.float64
+    )
+    _, d_rot = hand_reward().goal_distance(identity, turned)
+    assert d_rot.item() == pytest.approx(0.08, abs=1e-12)
+    at = hand_reward(rotation_threshold=d_rot.item())
+    above = hand_reward(rotation_threshold=float(np.nextafter(d_rot.item(), 1.0)))
+    assert (at(identity, turned).item(), above(identity, turned).item()) == (-1.0, 0.0)
+
+
+def test_unknown_ids_and_envs_are_named_in_the_error():
+    with pytest.raises(
+        ValueError, match=r"unknown env id 'not an env id'.*touch-sensor suffix and -vN"
+    ):
+        reward_fn_for_id("not an env id")
+    with pytest.raises(TypeError, match="^object is neither a Fetch nor a ShadowHand"):
+        reward_fn_for_env(object())
+    env = gym.make("FetchReachDense-v4")
+    message = r"^MujocoFetchReachEnv has reward_type='dense'; only the sparse reward is implemented"
+    with pytest.raises(ValueError, match=message):
+        reward_fn_for_env(env)
+    env.close()

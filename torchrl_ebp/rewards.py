@@ -9,13 +9,8 @@ relabeled batch, so it must be vectorised and must never leave torch.
   ``success − 1`` with ``success = (d_pos < distance_threshold) & (d_rot < rotation_threshold)``;
   goals are 7-d, position (x, y, z) then a quaternion in MuJoCo order (w, x, y, z).
 
-Note the comparisons differ on purpose, as they do in gymnasium-robotics: a Fetch distance equal
-to the threshold is a success, a Hand distance equal to the threshold is not.
-
-The Pen tasks ignore the rotation about z (``ignore_z_target_rotation=True``). gymnasium-robotics
-implements that with ``euler_a[2] = euler_b[2]``, which is right for one goal (what ``env.step``
-uses) but, on a batch, overwrites row 2 instead of the z angle of every row. :class:`HandReward`
-applies the per-goal meaning to every row, i.e. it equals ``compute_reward`` called goal by goal.
+A Fetch distance equal to the threshold is a success, a Hand one is not (as in
+gymnasium-robotics). Pen's ``ignore_z_target_rotation`` on a batch: docs/library.md (Rewards).
 """
 
 from __future__ import annotations
@@ -135,23 +130,12 @@ def fetch_reward(
     return -(distance > distance_threshold).to(achieved_goal.dtype)
 
 
-def _quat_mul(q0: torch.Tensor, q1: torch.Tensor) -> torch.Tensor:
-    """Hamilton product of ``[..., 4]`` quaternions (w, x, y, z), as rotations.quat_mul."""
+def _rotation_cosine(q0: torch.Tensor, q1: torch.Tensor) -> torch.Tensor:
+    """``[...]``: the w of ``q0 ⊗ conj(q1)`` for ``[..., 4]`` quaternions (w, x, y, z), the only
+    part of rotations.quat_mul(q0, quat_conjugate(q1)) the rotation distance reads."""
     w0, x0, y0, z0 = q0.unbind(-1)
     w1, x1, y1, z1 = q1.unbind(-1)
-    return torch.stack(
-        (
-            w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
-            w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
-            w0 * y1 + y0 * w1 + z0 * x1 - x0 * z1,
-            w0 * z1 + z0 * w1 + x0 * y1 - y0 * x1,
-        ),
-        dim=-1,
-    )
-
-
-def _quat_conjugate(q: torch.Tensor) -> torch.Tensor:
-    return torch.cat((q[..., :1], -q[..., 1:]), dim=-1)
+    return w0 * w1 + x0 * x1 + y0 * y1 + z0 * z1
 
 
 def _quat2euler(quat: torch.Tensor) -> torch.Tensor:
@@ -240,8 +224,7 @@ class HandReward:
                 euler_a, euler_b = _quat2euler(quat_a), _quat2euler(quat_b)
                 euler_a = torch.cat((euler_a[..., :2], euler_b[..., 2:]), dim=-1)
                 quat_a = _euler2quat(euler_a)
-            quat_diff = _quat_mul(quat_a, _quat_conjugate(quat_b))
-            d_rot = 2 * torch.arccos(quat_diff[..., 0].clamp(-1.0, 1.0))
+            d_rot = 2 * torch.arccos(_rotation_cosine(quat_a, quat_b).clamp(-1.0, 1.0))
         return d_pos, d_rot
 
     def __call__(self, achieved_goal: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
