@@ -103,6 +103,7 @@ TRAINING_SCRIPT = SCRIPT.parent / "training_overhead.py"
 
 def test_training_overhead_quick_writes_its_schema(tmp_path):
     """benchmarks/training_overhead.py --quick: every arm timed, ratios and targets reported."""
+    pytest.importorskip("stable_baselines3", reason="its SB3 arm needs the [bench] extra")
     proc = subprocess.run(
         [sys.executable, str(TRAINING_SCRIPT), "--quick", "--out", str(tmp_path)],
         capture_output=True,
