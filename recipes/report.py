@@ -78,6 +78,20 @@ def steps_to_reach(grid: np.ndarray, curve: np.ndarray, level: float) -> float:
     return float(grid[reached[0]]) if reached.size else float("nan")
 
 
+def plot_curves(curves: dict, runs: dict, env: str, path: Path) -> None:
+    """Mean ± std of test success over seeds against env steps, one line per arm."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for arm, (grid, mean, std) in curves.items():
+        ax.plot(grid, mean, label=f"{LABELS.get(arm, arm)} ({len(runs[arm])} seeds)")
+        ax.fill_between(grid, mean - std, mean + std, alpha=0.2)
+    ax.set(xlabel="env steps", ylabel="test success", ylim=(-0.02, 1.02), title=env)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
 def report_env(
     env_dir: Path, out_dir: Path, epochs: int | None = None, budgets: list[float] | None = None
 ) -> str:
@@ -89,19 +103,8 @@ def report_env(
     common = min(run["steps"][-1] for arm in arms for run in runs[arm])  # equal env steps
     curves = {arm: mean_curve(runs[arm], min(r["steps"][-1] for r in runs[arm])) for arm in arms}
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for arm in arms:
-        grid, mean, std = curves[arm]
-        ax.plot(grid, mean, label=f"{LABELS.get(arm, arm)} ({len(runs[arm])} seeds)")
-        ax.fill_between(grid, mean - std, mean + std, alpha=0.2)
-    ax.set(xlabel="env steps", ylabel="test success", ylim=(-0.02, 1.02), title=env_dir.name)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
     (out_dir / env_dir.name).mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_dir / env_dir.name / "curves.png", dpi=150)
-    plt.close(fig)
-
+    plot_curves(curves, runs, env_dir.name, out_dir / env_dir.name / "curves.png")
     base = curves.get("uniform")
     base_final = base[1][-1] if base is not None else float("nan")
     base_steps = steps_to_reach(base[0], base[1], base_final) if base is not None else float("nan")

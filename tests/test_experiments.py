@@ -61,12 +61,14 @@ def test_runner_resumes_exports_and_report_reads_the_exports(tmp_path):
     assert (tmp_path / "results/fetch_reach/curves.png").stat().st_size > 0
 
 
-def fake_run(results: Path, arm: str, seed: int, success: list[float], status="finished"):
+def fake_run(
+    results: Path, arm: str, seed: int, success: list[float], status="finished", at_reset=None
+):
     run = results / "push" / arm / f"seed{seed}"
-    for name, values in {
-        "test/success": success,
-        "time/wall": [10.0 * (k + 1) for k in range(len(success))],
-    }.items():
+    scalars = {"test/success": success, "time/wall": [10.0 * (k + 1) for k in range(len(success))]}
+    if at_reset is not None:
+        scalars["test/success_at_reset"] = at_reset
+    for name, values in scalars.items():
         path = run / "scalars" / f"{name}.csv"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("".join(f"{1000 * (k + 1)},{v}\n" for k, v in enumerate(values)))
@@ -76,7 +78,8 @@ def fake_run(results: Path, arm: str, seed: int, success: list[float], status="f
 def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tmp_path):
     results = tmp_path / "results"
     fake_run(results, "uniform", 1, [0.0, 0.0, 0.0])
-    fake_run(results, "ebp", 1, [0.0, 0.5, 0.5, 1.0])  # went on for a fourth epoch
+    # went on for a fourth epoch; logged the test episodes that start solved
+    fake_run(results, "ebp", 1, [0.0, 0.5, 0.5, 1.0], at_reset=[0.1, 0.2, 0.3, 0.9])
     fake_run(results, "per", 1, [0.0, 0.5], status="partial")
 
     def report(*args):
@@ -94,16 +97,18 @@ def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tm
     assert rows["| HER+EBP"][1] == "1 (seed1 finished (4 epochs, cut to 3))"
     env = next(p.name for p in results.iterdir() if p.is_dir())
     assert report("--epochs", f"{env}=3") == rows  # the same, per env
-    assert rows["| HER+EBP"][2] == "0.500 ± 0.000 @ 3000" and rows["| HER+EBP"][4] == "0.500"
+    assert rows["| HER+EBP"][2] == "0.500 ± 0.000 @ 3000" and rows["| HER+EBP"][5] == "0.500"
     assert rows["| HER+EBP"][3] == "0.333 ± 0.000"  # the mean of its 3 (< 5) epochs
+    assert rows["| HER+EBP"][4] == "0.200 (1 runs)" and rows["| HER"][4] == "–"  # cut to 3
     assert rows["| HER+PER"][1] == "1 (seed1 partial)"
-    assert rows["| HER"][6] == "–"  # HER's final success is 0: no sample-efficiency ratio
-    assert report()["| HER+EBP"][2] == "1.000 ± 0.000 @ 4000"
+    assert rows["| HER"][7] == "–"  # HER's final success is 0: no sample-efficiency ratio
+    whole = report()["| HER+EBP"]
+    assert whole[2] == "1.000 ± 0.000 @ 4000" and whole[4] == "0.375 (1 runs)"
 
     fake_run(results, "uniform", 1, [0.0, 0.0, 0.5])  # HER reaches its final 0.5 at 3000 steps
     rows = report("--epochs", "3")
-    assert rows["| HER"][6] == "1.00×" and rows["| HER+EBP"][6] == "1.50×"  # at 2000 steps
-    assert rows["| HER+PER"][6] == "1.50×"
+    assert rows["| HER"][7] == "1.00×" and rows["| HER+EBP"][7] == "1.50×"  # at 2000 steps
+    assert rows["| HER+PER"][7] == "1.50×"
 
 
 def test_epochs_may_be_given_per_env():

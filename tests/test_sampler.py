@@ -654,9 +654,9 @@ def test_trajectory_energies_are_the_stored_last_step_energies_of_the_intact_one
     make_frames, reward_fn, arm
 ):
     """Capacity 12; episodes of 5, 3 and 6 frames (ids 0-2, written as 8 + 6), then 2 frames
-    of a 4-frame episode (id 3). Frames 12-13 lap onto slots 0-1, so episode 0 is broken, episode 3 is still
-    open: only 1 and 2 count, each with the energy stored at its last step (t = 2 and 5), for
-    every arm (the uniform one never reads energies on writes)."""
+    of a 4-frame episode (id 3). Frames 12-13 lap onto slots 0-1, so episode 0 is broken and
+    episode 3 is still open: only 1 and 2 count, each with the energy stored at its last step
+    (t = 2 and 5), for every arm (the uniform one never reads energies on writes)."""
     rb = _rb(_arms(reward_fn, 12)[arm](), capacity=12)
     assert rb.sampler.trajectory_energies(rb.storage).numel() == 0
     first = make_frames([[5, 3, 6]])
