@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
 import agent as recipe_agent  # noqa: E402  (recipes/agent.py)
+import ray_cluster  # noqa: E402  (recipes/ray_cluster.py)
 import torch  # noqa: E402
 import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before torchrl)
 import workers  # noqa: E402  (recipes/workers.py)
@@ -146,7 +147,7 @@ def main() -> None:
     try:
         import ray  # noqa: F401
 
-        workers.connect_ray(config(env, episodes, 2, "ray"))  # a local instance with 2 CPUs
+        ray_cluster.connect_ray(config(env, episodes, 2, "ray"))  # a local instance with 2 CPUs
         plan += [  # both Ray setups share it (Ray CPUs only schedule actors)
             ("ray_1", config(env, episodes, 1, "ray", cpus=0.5), recipe_collector),
             ("ray_2", config(env, episodes, 2, "ray", cpus=0.5), recipe_collector),

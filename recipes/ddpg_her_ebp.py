@@ -55,12 +55,12 @@ from checkpoints import (
     save_checkpoint,
 )
 from omegaconf import DictConfig, OmegaConf
+from ray_cluster import connect_ray
 from run_logs import make_logger, rewind_logs
 from workers import (
     WorkerFailure,
     check_collector_config,
     collect,
-    connect_ray,
     make_collector,
     number_episodes,
     shutdown,

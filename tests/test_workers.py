@@ -30,6 +30,7 @@ from torchrl_ebp.rewards import fetch_reward
 
 sys.path.insert(0, str(ROOT / "recipes"))
 import agent as recipe_agent  # noqa: E402
+import ray_cluster as recipe_ray  # noqa: E402  (recipes/ray_cluster.py)
 import utils  # noqa: E402
 import workers  # noqa: E402
 
@@ -40,7 +41,7 @@ T = 50  # FetchReach horizon
 @pytest.fixture(scope="module")
 def ray_cluster():
     """A local 2-CPU Ray cluster on loopback; yields its address (host:port)."""
-    workers.start_local_ray(
+    recipe_ray.start_local_ray(
         num_cpus=2,
         include_dashboard=False,
         log_to_driver=False,
@@ -337,7 +338,7 @@ def test_a_ray_address_that_never_answers_fails_at_its_deadline(silent_listener)
         ConnectionError,
         match=rf"ray.address='{silent_listener}': no Ray head answered within 1 s \(TimeoutError",
     ):
-        workers.connect_ray(cfg)
+        recipe_ray.connect_ray(cfg)
 
 
 def test_a_ray_address_that_is_no_ray_head_or_refuses_is_named(chatty_listener):
@@ -345,15 +346,15 @@ def test_a_ray_address_that_is_no_ray_head_or_refuses_is_named(chatty_listener):
     with pytest.raises(
         ConnectionError, match=rf"ray.address='{chatty_listener}'.*not an HTTP/2 \(gRPC\)"
     ):
-        workers.connect_ray(cfg)
+        recipe_ray.connect_ray(cfg)
     with pytest.raises(ConnectionError, match=r"ray.address='127.0.0.1:1'.*ray start --head"):
-        workers.connect_ray(compose("collector.backend=ray", "ray.address=127.0.0.1:1"))
+        recipe_ray.connect_ray(compose("collector.backend=ray", "ray.address=127.0.0.1:1"))
     with pytest.raises(ValueError, match="ray.address='nohost'.*host:port"):
-        workers.connect_ray(compose("collector.backend=ray", "ray.address=nohost"))
+        recipe_ray.connect_ray(compose("collector.backend=ray", "ray.address=nohost"))
 
 
 def test_a_local_ray_instance_is_on_loopback_without_usage_stats(ray_cluster):
-    """The recipe's local instance (``ray.address=null``, via ``workers.start_local_ray``, as
+    """The recipe's local instance (``ray.address=null``, via ``recipe_ray.start_local_ray``, as
     the fixture) advertises and binds 127.0.0.1 only; usage stats are off."""
     import ipaddress
 
@@ -369,4 +370,4 @@ def test_a_local_ray_instance_is_on_loopback_without_usage_stats(ray_cluster):
 def test_ray_backend_without_ray_gives_an_install_hint(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(RuntimeError, match=r"pip install -e '\.\[ray\]'"):
-        workers.connect_ray(compose("collector.backend=ray"))
+        recipe_ray.connect_ray(compose("collector.backend=ray"))

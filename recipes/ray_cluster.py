@@ -1,0 +1,163 @@
+"""The Ray cluster of ``ddpg_her_ebp.py`` (``collector.backend=ray``): start a local instance
+bound to loopback or join ``ray.address``, with a deadline and a clear error instead of a hang.
+Every private Ray name is touched in ``_ray_on_loopback`` and checked by ``_check_ray_constants``.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import os
+import signal
+import socket
+import time
+from contextlib import contextmanager
+
+from omegaconf import DictConfig
+
+RAY_HINT = "collector.backend=ray needs Ray: pip install -e '.[ray]' (ray==2.61.0)"
+LOOPBACK = "127.0.0.1"  # where a local Ray instance (ray.address=null) binds
+
+
+@contextmanager
+def _deadline(seconds: float, what: str):
+    """Raises ``TimeoutError(what)`` if the block runs longer than ``seconds`` (main thread)."""
+
+    def expire(signum, frame):
+        raise TimeoutError(what)
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def connect_ray(cfg: DictConfig) -> None:
+    """Starts or joins the Ray cluster of ``ray.address``.
+
+    ``null`` starts a local instance with a CPU per training worker, bound to loopback
+    (127.0.0.1: its GCS, raylet and object store are reachable from this machine only);
+    ``auto`` joins the cluster that ``ray start --head`` started on this machine (or
+    ``RAY_ADDRESS``); ``host:port`` joins that head. An address that does not answer within
+    ``ray.connect_timeout_s`` fails with the address in the message. Ray's usage-stats reporter
+    is off unless ``RAY_USAGE_STATS_ENABLED`` is set.
+    """
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # read when a head starts
+    try:
+        import ray
+    except ModuleNotFoundError as err:
+        raise RuntimeError(f"{RAY_HINT}; it is not installed.") from err
+    address, timeout = cfg.ray.address, float(cfg.ray.connect_timeout_s)
+    need = cfg.collector.num_workers * cfg.ray.cpus_per_worker
+    init = dict(include_dashboard=False, log_to_driver=False, logging_level="warning")
+    if address is None:
+        start_local_ray(num_cpus=max(math.ceil(need), 1), **init)
+        return
+    if address != "auto":
+        host, _, port = str(address).rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError(
+                f"ray.address={address!r}: expected host:port (the head's GCS port, 6379 by "
+                "default), auto, or null for a local instance."
+            )
+        try:
+            _check_grpc_server(host, int(port), timeout)
+        except OSError as err:  # refused, unreachable, or silent (TimeoutError)
+            raise ConnectionError(
+                f"ray.address={address!r}: no Ray head answered within {timeout:g} s "
+                f"({type(err).__name__}: {err}). Start one with `ray start --head --port={port}` "
+                "on that node, or fix the address."
+            ) from err
+    loopback = address != "auto" and _is_loopback(host)
+    if loopback:  # checked outside the try below, which would word it as a connection error
+        _check_ray_constants()
+    try:
+        with _deadline(timeout, f"no answer within {timeout:g} s"), _ray_on_loopback(loopback):
+            ray.init(address=address, **init)
+    except Exception as err:  # ConnectionError, a timeout, or an RPC error of a non-Ray peer
+        ray.shutdown()
+        raise ConnectionError(
+            f"ray.address={address!r}: {type(err).__name__}: {err}. Is a Ray head running "
+            "there? Start one with `ray start --head`, or set ray.address=null for a local "
+            "instance."
+        ) from err
+
+
+def start_local_ray(**init) -> None:
+    """``ray.init(**init)`` of a local instance whose GCS, raylet and workers listen on and
+    advertise 127.0.0.1 only."""
+    import ray
+
+    _check_ray_constants()
+    with _ray_on_loopback():
+        ray.init(_node_ip_address=LOOPBACK, **init)
+
+
+@contextmanager
+def _ray_on_loopback(active: bool = True):
+    """Keeps ``ray.init`` on loopback inside the block: a local instance's node address, or
+    a head's address (``127.0.0.1:port``) that a driver joins.
+
+    Ray 2.61 replaces a loopback address by this host's interface address
+    (``resolve_ip_for_localhost``) unless multi-node clusters are off
+    (``ray._private.ray_constants.ENABLE_RAY_CLUSTER``, read at call time), so they are turned
+    off for the block. This is the one place that touches it; ``tests/test_workers.py`` checks
+    that a local instance is on loopback and that a recipe joins one there.
+    """
+    if not active:
+        yield
+        return
+    from ray._private import ray_constants
+
+    previous, ray_constants.ENABLE_RAY_CLUSTER = ray_constants.ENABLE_RAY_CLUSTER, False
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = previous
+
+
+def _check_ray_constants() -> None:
+    """The one private Ray name this module touches (:func:`_ray_on_loopback`) must exist."""
+    import ray
+    from ray._private import ray_constants
+
+    if not hasattr(ray_constants, "ENABLE_RAY_CLUSTER"):
+        raise RuntimeError(
+            f"ray {ray.__version__} has no ray._private.ray_constants.ENABLE_RAY_CLUSTER: "
+            "recipes/ray_cluster.py cannot keep Ray on loopback; update _ray_on_loopback."
+        )
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # a host name
+        return False
+
+
+def _check_grpc_server(host: str, port: int, timeout: float) -> None:
+    """Raises ``OSError`` unless ``host:port`` answers an HTTP/2 handshake (a Ray head's GCS
+    is a gRPC server) within ``timeout`` s: ``TimeoutError`` for a peer that accepts the
+    connection and stays silent, ``ConnectionError`` for one that answers something else.
+
+    ``ray.init(address=...)`` waits for such a peer inside Ray's C++ client, where no Python
+    signal (so no deadline) reaches it; this check keeps the wait bounded.
+    """
+    preface = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+    deadline = time.monotonic() + timeout
+    with socket.create_connection((host, port), timeout=timeout) as sock:
+        sock.sendall(preface)  # the client preface and an empty SETTINGS frame
+        header = b""
+        while len(header) < 9:  # the server's first frame header: a SETTINGS frame (type 4)
+            sock.settimeout(max(deadline - time.monotonic(), 1e-3))
+            chunk = sock.recv(9 - len(header))
+            if not chunk:
+                break
+            header += chunk
+    if len(header) < 9 or header[3] != 4:
+        raise ConnectionError(f"the peer answered {header!r}, not an HTTP/2 (gRPC) handshake")
