@@ -658,7 +658,8 @@ def test_trajectory_energies_are_the_stored_last_step_energies_of_the_intact_one
     episode 3 is still open: only 1 and 2 count, each with the energy stored at its last step
     (t = 2 and 5), for every arm (the uniform one never reads energies on writes)."""
     rb = _rb(_arms(reward_fn, 12)[arm](), capacity=12)
-    assert rb.sampler.trajectory_energies(rb.storage).numel() == 0
+    empty = rb.sampler.trajectory_energies(rb.storage)
+    assert empty.shape == (0,) and empty.dtype == torch.float64
     first = make_frames([[5, 3, 6]])
     for frames in (first[:8], first[8:], make_frames([[4]], first_id=3)[:2]):
         traj, step = frames["achieved_goal"][:, 0], frames["step"].double()
@@ -667,3 +668,33 @@ def test_trajectory_energies_are_the_stored_last_step_energies_of_the_intact_one
     energies = rb.sampler.trajectory_energies(rb.storage)
     assert energies.dtype == torch.float64
     assert sorted(energies.tolist()) == [0.5 * 12 + 0.125, 0.5 * 25 + 0.125]
+
+
+def test_trajectory_energies_without_the_energy_key_name_it_and_the_transform(
+    make_frames, reward_fn
+):
+    """The uniform arm stores frames without energies; asking for them names the key and the
+    transform that writes it."""
+    rb = _rb(EnergyPrioritizedSampler(reward_fn, prioritize=False))
+    rb.extend(make_frames([[3, 4]]).exclude(("next", "trajectory_energy")))
+    with pytest.raises(KeyError, match=r"'trajectory_energy'.*add torchrl_ebp.TrajectoryEnergy"):
+        rb.sampler.trajectory_energies(rb.storage)
+
+
+def test_a_bad_energy_is_reported_at_its_own_slot_after_zero_energies(make_frames, reward_fn):
+    """Zero energies are valid (an object that never moved): in a write of a zero-energy
+    episode (slots 0-2) and one with a NaN energy (slots 3-5), the error names slot 3."""
+    frames = make_frames([[3, 3]], energy=lambda i: [0.0, float("nan")][i])
+    rb = _rb(EnergyPrioritizedSampler(reward_fn))
+    with pytest.raises(ValueError, match="got nan at storage slot 3. Compute it with"):
+        rb.extend(frames)
+
+
+def test_per_with_every_priority_zero_asks_for_eps(make_frames, reward_fn):
+    rb = _rb(HindsightPERSampler(reward_fn, max_capacity=20, eps=0.0), 20, batch_size=8)
+    rb.extend(make_frames([[5, 5]]))
+    rb.update_priority(torch.arange(10), torch.zeros(10))
+    with pytest.raises(
+        RuntimeError, match="every priority is zero; keep eps > 0 so that a zero TD"
+    ):
+        rb.sample()
