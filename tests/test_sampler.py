@@ -698,3 +698,18 @@ def test_per_with_every_priority_zero_asks_for_eps(make_frames, reward_fn):
         RuntimeError, match="every priority is zero; keep eps > 0 so that a zero TD"
     ):
         rb.sample()
+
+
+def test_a_refused_write_takes_what_it_overwrote_out_of_the_per_tree(make_frames, reward_fn):
+    """PER, capacity 12: episodes 0 (5 frames) and 1 (4) in slots 0-8, then a refused write of
+    6 frames (id 2 reused after its done) in slots 9-11 and 0-2. It breaks episode 0: from then
+    on PER draws only episode 1's 4 slots, never episode 0's remaining slots 3-4 nor the
+    refused rows."""
+    rb = _rb(HindsightPERSampler(reward_fn, max_capacity=12), 12, batch_size=64)
+    rb.extend(make_frames([[5, 4]]))
+    bad = make_frames([[3, 3]], first_id=2)
+    bad["collector", "traj_ids"] = torch.full((6,), 2)
+    with pytest.raises(ValueError, match=r"Trajectory ids \[2\]"):
+        rb.extend(bad)
+    drawn = torch.cat([rb.sample()["index"] for _ in range(50)])
+    assert set(drawn.tolist()) == {5, 6, 7, 8}
