@@ -15,7 +15,7 @@ import torch
 from buffer_checkpoint import load_buffer, remove_unlisted, save_buffer
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from utils import anneal_updates
+from utils import anneal_updates, episode_success
 
 CHECKPOINT = "checkpoint.pt"
 # Keys (and groups) a resumed run may change; everything else must match the checkpoint's config.
@@ -76,7 +76,7 @@ class Progress:
         done = episodes["next", "done"].reshape(-1)
         self.env_steps += done.numel()
         self.episodes += int(done.sum())
-        self.add(train_success=episodes["next", "is_success"].reshape(-1)[done].double().mean())
+        self.add(train_success=episode_success(episodes))
 
 
 def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:

@@ -121,11 +121,16 @@ def evaluation_scores(test: TensorDictBase, reward_fn: Callable) -> tuple[float,
     episodes with ``is_success`` at their last step, and of those that start at their goal
     (reward 0 at the first step: what a policy that never moves the object scores; about 5 %
     of FetchPush's resets place the object there)."""
-    done = test["next", "done"].reshape(-1)
-    first = episode_starts(done)
+    first = episode_starts(test["next", "done"].reshape(-1))
     start = reward_fn(test["achieved_goal"][first], test["desired_goal"][first])
-    success = test["next", "is_success"].reshape(-1)[done].double().mean().item()
-    return success, (start.reshape(-1) == 0).double().mean().item()
+    return episode_success(test).item(), (start.reshape(-1) == 0).double().mean().item()
+
+
+def episode_success(frames: TensorDictBase) -> torch.Tensor:
+    """The share of the whole episodes in ``[E·T]`` frames with ``is_success`` at their last
+    step (a float64 tensor: no host sync)."""
+    done = frames["next", "done"].reshape(-1)
+    return frames["next", "is_success"].reshape(-1)[done].double().mean()
 
 
 def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> None:
