@@ -37,8 +37,8 @@ seed: 3
 device: auto
 threads: 1
 run_dir: runs/fetch_push/ebp/seed3
-resume: null
-epochs: 30
+resume: runs/fetch_push/ebp/seed3
+epochs: 60
 cycles: 50
 episodes_per_cycle: 2
 batches: 40
@@ -70,7 +70,7 @@ exploration:
   noise_eps: 0.2
   random_eps: 0.3
 analysis:
-  energy_td_every: 0
+  energy_td_every: 10
   trajectories: 1000
 normalizer:
   clip_obs: 200.0
