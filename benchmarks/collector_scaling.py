@@ -1,5 +1,5 @@
 """Env steps/s of the recipe's collection with 1 and 2 workers: local processes, one
-``ParallelEnv``, and Ray actors.
+``ParallelEnv``, Ray actors on a local instance and on a 2-node cluster.
 
 Usage::
 
@@ -7,9 +7,13 @@ Usage::
     .venv/bin/python benchmarks/collector_scaling.py --quick --out /tmp/bench   # CI smoke size
 
 Setups: ``local_1`` (``Collector``), ``local_2`` (``MultiSyncCollector``), ``parallel_env_2``
-(``Collector`` over ``ParallelEnv(2)``), ``ray_1`` and ``ray_2`` (``RayCollector``, when Ray is
-installed). A cycle is the recipe's ``workers.collect``, interleaved round robin over the setups;
-env steps/s = env steps of a cycle / its median time. Speed is reported, never asserted.
+(``Collector`` over ``ParallelEnv(2)``), ``ray_1`` and ``ray_2`` (``RayCollector`` on a local
+instance, when Ray is installed). Then, in a second phase (a driver joins one Ray cluster at a
+time), ``ray_2nodes_2``: 2 workers spread over the 2 worker nodes of a ``ray.cluster_utils``
+cluster on 127.0.0.1, timed beside a second ``local_1`` as that phase's reference. A cycle is
+the recipe's ``workers.collect``, interleaved round robin over a phase's setups; env steps/s =
+env steps of a cycle / its median time; the weight sync (``update_policy_weights_``) and, on
+Ray, the weight check of every batch are timed apart. Speed is reported, never asserted.
 
 Details: docs/benchmarks.md (Collection with 1 and 2 workers).
 """
@@ -42,8 +46,10 @@ FULL = dict(env="fetch_push", cycles=20, episodes_per_cycle=2)
 QUICK = dict(env="fetch_reach", cycles=2, episodes_per_cycle=1)
 
 
-def config(env: str, episodes: int, workers_: int, backend: str = "local", cpus: float = 1):
-    overrides = [
+def config(
+    env: str, episodes: int, workers_: int, backend: str = "local", cpus: float = 1, *extra: str
+):
+    overrides = [*extra,
         f"ray.cpus_per_worker={cpus}",
         f"env={env}",
         f"episodes_per_cycle={episodes}",
@@ -82,9 +88,24 @@ class Setup:
         self.batches = iter(self.collector)
         self.episodes = cfg.collector.num_workers * cfg.episodes_per_cycle
         self.times: list[float] = []
+        self.sync_times: list[float] = []  # update_policy_weights_ (+ Ray's weight check)
+        self.cycle_sync: list[float] = []  # their sum per timed cycle
         self.cycles = 0
+        for method in ("update_policy_weights_", "check_weights"):
+            if hasattr(self.collector, method):
+                setattr(self.collector, method, self.timed(getattr(self.collector, method)))
+
+    def timed(self, method):
+        def call(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = method(*args, **kwargs)
+            self.sync_times.append(time.perf_counter() - t0)
+            return out
+
+        return call
 
     def cycle(self, timed: bool) -> None:
+        synced = len(self.sync_times)
         t0 = time.perf_counter()
         batch = workers.collect(
             self.collector,
@@ -98,6 +119,7 @@ class Setup:
         self.cycles += 1
         if timed:
             self.times.append(seconds)
+            self.cycle_sync.append(sum(self.sync_times[synced:]))
         self.steps = batch.numel()
 
     def record(self) -> dict:
@@ -108,6 +130,7 @@ class Setup:
             "median_cycle_s": median,
             "cycle_s": self.times,
             "env_steps_per_s": self.steps / median,
+            "median_weight_sync_s": statistics.median(self.cycle_sync),
         }
 
 
@@ -117,6 +140,29 @@ def recipe_collector(cfg, policy):
     return workers.make_collector(
         cfg, policy, episodes=cfg.episodes_per_cycle, deterministic=False, device=cpu
     )
+
+
+def time_phase(plan: list, cycles: int, reference: str) -> dict:
+    """Builds the setups of ``plan``, times ``cycles`` interleaved cycles of each, and returns
+    their records with env steps/s as a ratio to the ``reference`` setup's."""
+    setups = [Setup(name, cfg, build) for name, cfg, build in plan]
+    try:
+        for setup in setups:
+            setup.cycle(timed=False)
+        for k in range(cycles):
+            for setup in setups[k % len(setups) :] + setups[: k % len(setups)]:
+                setup.cycle(timed=True)
+    finally:
+        workers.shutdown(*(setup.collector for setup in setups))
+    results = {setup.name: setup.record() for setup in setups}
+    base = results[reference]["env_steps_per_s"]
+    for record in results.values():
+        record["ratio_to_reference"] = record["env_steps_per_s"] / base
+        record["reference"] = reference
+    if any(setup.name == "ray_2nodes_2" for setup in setups):
+        nodes = {w["node_id"] for w in setups[-1].collector.workers}
+        results["ray_2nodes_2"]["worker_nodes"] = len(nodes)
+    return results
 
 
 def main() -> None:
@@ -159,20 +205,19 @@ def main() -> None:
         skipped = {"ray_1": "--no-ray", "ray_2": "--no-ray"}
 
     load_before, start = list(os.getloadavg()), time.perf_counter()
-    setups = [Setup(name, cfg, build) for name, cfg, build in plan]
-    try:
-        for setup in setups:
-            setup.cycle(timed=False)
-        for k in range(sched["cycles"]):
-            for setup in setups[k % len(setups) :] + setups[: k % len(setups)]:
-                setup.cycle(timed=True)
-    finally:
-        workers.shutdown(*(setup.collector for setup in setups))
-
-    results = {setup.name: setup.record() for setup in setups}
-    base = results["local_1"]["env_steps_per_s"]
-    for record in results.values():
-        record["ratio_to_local_1"] = record["env_steps_per_s"] / base
+    results = time_phase(plan, sched["cycles"], "local_1")
+    if skipped:
+        skipped["ray_2nodes_2"] = skipped["ray_2"]
+    else:  # phase 2: the driver leaves the local instance and joins a 2-node cluster
+        with ray_cluster.loopback_cluster(cpus_per_node=1) as cluster:
+            address = f"ray.address={cluster.address}"
+            on_nodes = config(env, episodes, 2, "ray", 1, address, "ray.spread=true")
+            ray_cluster.connect_ray(on_nodes)
+            phase = [
+                ("local_1_phase2", config(env, episodes, 1), recipe_collector),
+                ("ray_2nodes_2", on_nodes, recipe_collector),
+            ]
+            results.update(time_phase(phase, sched["cycles"], "local_1_phase2"))
     results.update({name: {"skipped": why} for name, why in skipped.items()})
     report = {
         "meta": {
@@ -185,11 +230,11 @@ def main() -> None:
         },
         "schedule": {
             **sched,
-            "env_id": setups[0].cfg.env.id,
-            "horizon": setups[0].cfg.env.horizon,
+            "env_id": plan[0][1].env.id,
+            "horizon": plan[0][1].env.horizon,
             "cycle": "workers.collect: weights to the workers, seeded reset, "
             "episodes_per_cycle whole episodes per worker",
-            "interleave": "round robin over the setups, first rotating each cycle; one "
+            "interleave": "round robin over a phase's setups, first rotating each cycle; one "
             "untimed warm-up cycle each",
         },
         "results": results,
@@ -201,14 +246,18 @@ def main() -> None:
         f"{episodes} episode(s) per worker, cpu={report['meta']['cpu_model']}, load "
         f"{load_before[0]:.2f} -> {report['meta']['load_avg_after'][0]:.2f}"
     )
-    print(f"{'setup':16} {'workers':>7} {'median cycle s':>14} {'env steps/s':>11} {'vs 1':>6}")
+    print(
+        f"{'setup':16} {'workers':>7} {'median cycle s':>14} {'env steps/s':>11} {'vs 1':>6} "
+        f"{'weight sync s':>13}"
+    )
     for name, record in results.items():
         if "skipped" in record:
             print(f"{name:16} skipped: {record['skipped']}")
             continue
         print(
             f"{name:16} {record['workers']:>7} {record['median_cycle_s']:>14.3f} "
-            f"{record['env_steps_per_s']:>11.0f} {record['ratio_to_local_1']:>6.2f}"
+            f"{record['env_steps_per_s']:>11.0f} {record['ratio_to_reference']:>6.2f} "
+            f"{record['median_weight_sync_s']:>13.4f}"
         )
     print(f"wrote {args.out / 'collector_scaling.json'}")
 

@@ -19,7 +19,9 @@ from utils import anneal_updates, episode_success
 
 CHECKPOINT = "checkpoint.pt"
 # Keys (and groups) a resumed run may change; everything else must match the checkpoint's config.
-# Where the workers run is among them: a run started locally may continue on a Ray cluster.
+# Where and how many workers run is among them: a run started locally may continue on a Ray
+# cluster, and one that lost a node may continue with fewer workers (from then on each cycle
+# collects and updates less: docs/recipe.md, Workers).
 RESUMABLE_KEYS = (
     "resume",
     "run_dir",
@@ -28,6 +30,7 @@ RESUMABLE_KEYS = (
     "threads",
     "analysis",
     "collector.backend",
+    "collector.num_workers",
     "ray",
 )
 

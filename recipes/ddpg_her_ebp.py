@@ -55,7 +55,7 @@ from checkpoints import (
     save_checkpoint,
 )
 from omegaconf import DictConfig, OmegaConf
-from ray_cluster import connect_ray
+from ray_cluster import connect_ray, log_placement
 from run_logs import make_logger, rewind_logs
 from workers import (
     WorkerFailure,
@@ -216,6 +216,7 @@ def main(cfg: DictConfig) -> None:
                     rb, loss_module, max_trajectories=cfg.analysis.trajectories, generator=draw
                 )["pearson_r"]
             logger.log_metrics(metrics, step=progress.env_steps)
+            log_placement(run_dir, progress.epoch + 1, collector, evaluator)  # Ray only
             progress.epoch, progress.cycle, progress.epoch_sums = progress.epoch + 1, 0, {}
             summary = dict(
                 epoch=progress.epoch,

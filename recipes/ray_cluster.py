@@ -1,19 +1,29 @@
-"""The Ray cluster of ``ddpg_her_ebp.py`` (``collector.backend=ray``): start a local instance
-bound to loopback or join ``ray.address``, with a deadline and a clear error instead of a hang.
+"""The Ray side of ``ddpg_her_ebp.py`` (``collector.backend=ray``): start a local instance
+bound to loopback or join ``ray.address``, with a deadline and a clear error instead of a hang;
+and :class:`PlacedRayCollector`, TorchRL's ``RayCollector`` that knows on which node each worker
+runs and checks after every batch that the learner's weights reached it.
 Every private Ray name is touched in ``_ray_on_loopback`` and checked by ``_check_ray_constants``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import ipaddress
+import json
 import math
 import os
+import shutil
 import signal
 import socket
+import tempfile
 import time
 from contextlib import contextmanager
+from pathlib import Path
 
 from omegaconf import DictConfig
+from tensordict import TensorDict
+from torch import nn
+from torchrl.collectors.distributed import RayCollector
 
 RAY_HINT = "collector.backend=ray needs Ray: pip install -e '.[ray]' (ray==2.61.0)"
 LOOPBACK = "127.0.0.1"  # where a local Ray instance (ray.address=null) binds
@@ -119,6 +129,50 @@ def _ray_on_loopback(active: bool = True):
         ray_constants.ENABLE_RAY_CLUSTER = previous
 
 
+@contextmanager
+def loopback_cluster(cpus_per_node: int, nodes: int = 2, store_mib: int = 100):
+    """A several-node Ray cluster on this machine, for tests and benchmarks: a head without
+    CPUs (the driver's node) and ``nodes`` worker nodes of ``cpus_per_node`` CPUs, each its own
+    raylet and object store (``ray.cluster_utils.Cluster``), all on 127.0.0.1. Yields the
+    ``Cluster``; shut down, with its private temp dir, at the end.
+
+    Set for the block and inherited by every node and driver started in it: a temp dir of its
+    own (short, for Ray's socket paths; ``auto`` finds this cluster only), no usage stats, and
+    no lookup of this host's interface address (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``).
+    """
+    from ray.cluster_utils import Cluster
+
+    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")
+    env = dict(
+        RAY_TMPDIR=temp, RAY_USAGE_STATS_ENABLED="0", RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0"
+    )
+    saved = {key: os.environ.get(key) for key in env}
+    os.environ.update(env)
+    node = dict(node_ip_address=LOOPBACK, object_store_memory=store_mib * 2**20)
+    try:
+        with _ray_on_loopback():
+            cluster = Cluster(
+                initialize_head=True,
+                head_node_args=dict(num_cpus=0, include_dashboard=False, **node),
+                enable_token_auth=False,  # no ~/.ray/auth_token written; ports on loopback
+            )
+        try:
+            with _ray_on_loopback():
+                for _ in range(nodes):
+                    cluster.add_node(num_cpus=cpus_per_node, **node)
+                cluster.wait_for_nodes()
+            yield cluster
+        finally:
+            cluster.shutdown()
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+        shutil.rmtree(temp, ignore_errors=True)
+
+
 def _check_ray_constants() -> None:
     """The one private Ray name this module touches (:func:`_ray_on_loopback`) must exist."""
     import ray
@@ -161,3 +215,102 @@ def _check_grpc_server(host: str, port: int, timeout: float) -> None:
             header += chunk
     if len(header) < 9 or header[3] != 4:
         raise ConnectionError(f"the peer answered {header!r}, not an HTTP/2 (gRPC) handshake")
+
+
+# ====================================================================
+# Where the workers run
+# ---------------------
+
+
+def _probe_functions():
+    """``(digest, probe)``: a digest of every parameter and buffer of a module (what a weight
+    update sends), and the function each Ray actor runs on its ``Collector``
+    (``actor.__ray_call__``) to say where it runs and which weights it holds.
+
+    Both are built in this closure, so cloudpickle ships their code by value: the actors need
+    not import this module (only the driver has ``recipes/`` on its path).
+    """
+
+    def digest(module: nn.Module) -> str:
+        hashed = hashlib.sha1()
+        for key, value in sorted(TensorDict.from_module(module).flatten_keys(".").items()):
+            hashed.update(key.encode())
+            hashed.update(value.detach().cpu().contiguous().numpy().tobytes())
+        return hashed.hexdigest()[:16]
+
+    def probe(collector) -> dict:
+        import ray
+
+        context = ray.get_runtime_context()
+        return dict(
+            actor=context.get_actor_id(),
+            node_id=context.get_node_id(),
+            node_ip=ray.util.get_node_ip_address(),
+            pid=os.getpid(),
+            policy=digest(collector.policy),
+        )
+
+    return digest, probe
+
+
+weights_digest, _worker_probe = _probe_functions()
+
+
+class PlacedRayCollector(RayCollector):
+    """``RayCollector`` that records where each worker runs and checks the weights it holds.
+
+    :meth:`check_weights` (run at construction and by ``workers.collect`` after every batch)
+    asks each actor for its node, process and a digest of its policy's weights, keeps the
+    answers in :attr:`workers` (by worker index), and raises if a worker's weights are not the
+    learner's: the weight update of that batch did not reach it.
+    """
+
+    def __init__(self, *args, role: str, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.role = role
+        self.workers: list[dict] = []
+        self.learner_digest = ""
+        self.check_weights()
+
+    def check_weights(self, timeout: float = 60.0) -> list[dict]:
+        import ray
+
+        # the module RayCollector sends the weights from (its local_policy() is broken in 0.15)
+        expected = self.learner_digest = weights_digest(self.policy)
+        answers = ray.get(
+            [actor.__ray_call__.remote(_worker_probe) for actor in self.remote_collectors],
+            timeout=timeout,
+        )
+        self.workers = [dict(worker=index, **answer) for index, answer in enumerate(answers)]
+        stale = [worker for worker in self.workers if worker["policy"] != expected]
+        if stale:
+            raise RuntimeError(
+                "; ".join(
+                    f"{self.role} worker {w['worker']} (node {w['node_id']} at {w['node_ip']}, "
+                    f"pid {w['pid']}) holds policy weights {w['policy']}"
+                    for w in stale
+                )
+                + f", the learner's are {expected}: the weight update did not reach it."
+            )
+        return self.workers
+
+    def node_of(self, actor_id: str) -> dict | None:
+        """The recorded worker whose actor is ``actor_id`` (hex), if any."""
+        return next((w for w in self.workers if w["actor"] == actor_id), None)
+
+
+def log_placement(run_dir: Path, epoch: int, *collectors) -> None:
+    """Appends where the learner and each Ray worker ran this epoch, with the weight digests
+    they held, to ``run_dir/ray_workers.jsonl`` (nothing for local collectors)."""
+    placed = [c for c in collectors if isinstance(c, PlacedRayCollector)]
+    if not placed:
+        return
+    import ray
+
+    record = dict(
+        epoch=epoch,
+        driver=dict(node_id=ray.get_runtime_context().get_node_id(), pid=os.getpid()),
+        **{c.role: dict(learner=c.learner_digest, workers=c.workers) for c in placed},
+    )
+    with open(run_dir / "ray_workers.jsonl", "a") as file:
+        file.write(json.dumps(record) + "\n")

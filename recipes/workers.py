@@ -16,6 +16,7 @@ from collections.abc import Iterator
 
 import torch
 from omegaconf import DictConfig
+from ray_cluster import PlacedRayCollector
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector, MultiSyncCollector
@@ -46,6 +47,8 @@ def check_collector_config(cfg: DictConfig) -> None:
         raise ValueError(f"collector.num_workers={collector.num_workers!r}: expected an int >= 1.")
     if collector.backend not in BACKENDS:
         raise ValueError(f"collector.backend={collector.backend!r}: expected one of {BACKENDS}.")
+    if not isinstance(cfg.ray.spread, bool):
+        raise ValueError(f"ray.spread={cfg.ray.spread!r}: expected true or false.")
     ratio = collector.utd_ratio
     if ratio is not None and (isinstance(ratio, bool) or not ratio > 0):
         raise ValueError(
@@ -72,8 +75,10 @@ def make_collector(
       ``MultiSyncCollector`` processes (measured faster than one ``ParallelEnv``,
       ``benchmarks/collector_scaling.py``).
     - ``backend=ray``: ``N`` Ray actors, each a ``Collector`` of one env with its own copy of
-      the policy (on the CPU); :func:`connect_ray` must have run first. Test collectors reserve
-      no Ray CPUs: they run only while the training workers wait.
+      the policy (on the CPU), in a :class:`PlacedRayCollector` that checks their weights after
+      every batch; :func:`connect_ray` must have run first. Test collectors reserve no Ray
+      CPUs: they run only while the training workers wait. ``ray.spread=true`` asks Ray to
+      spread the actors over the nodes (its ``SPREAD`` strategy).
     """
     workers = cfg.collector.num_workers
     kwargs = dict(
@@ -92,14 +97,18 @@ def make_collector(
             )
         cpus = 0 if deterministic else cfg.ray.cpus_per_worker
         _check_ray_room(cfg, workers * cpus)
-        return RayCollector(
+        remote = dict(num_cpus=cpus, num_gpus=0, memory=None)
+        if cfg.ray.spread:
+            remote["scheduling_strategy"] = "SPREAD"
+        return PlacedRayCollector(
             [make] * workers,
             policy,
+            role="test" if deterministic else "training",
             total_frames=2**62,  # RayCollector has no "endless" (-1)
             sync=True,
             collector_class=Collector,
             collector_kwargs=dict(policy_device="cpu", auto_register_policy_transforms=False),
-            remote_configs=dict(num_cpus=cpus, num_gpus=0, memory=None),
+            remote_configs=remote,
             **kwargs,
         )
     local = dict(
@@ -189,6 +198,8 @@ def collect(
         else:
             collector.reset()
         batch = next(batches).reshape(-1)  # Ray stacks its workers' batches: [workers, E·T]
+        if isinstance(collector, PlacedRayCollector):
+            collector.check_weights()  # each worker collected with the weights just sent
     except WorkerFailure:
         raise
     except Exception as err:
@@ -244,9 +255,21 @@ def _dead_actors(collector: RayCollector, err: BaseException, actors: list[str])
     while cause is not None and not isinstance(cause, ray.exceptions.RayActorError):
         cause = cause.__cause__ or cause.__context__
 
+    try:
+        alive = {node["NodeID"]: node["Alive"] for node in ray.nodes()}
+    except Exception:  # the head is gone too: say nothing of the nodes
+        alive = None
+
     def name(died: ray.exceptions.RayActorError) -> str:
         index = actors.index(died.actor_id) if died.actor_id in actors else "?"
-        node = f" on {died.ip}" if getattr(died, "ip", None) else ""
+        placed = None
+        if isinstance(collector, PlacedRayCollector):
+            placed = collector.node_of(died.actor_id)
+        if placed is not None:  # where it ran, as it said at its last weight check
+            gone = ", which left the cluster" if alive and not alive.get(placed["node_id"]) else ""
+            node = f" on node {placed['node_id']} at {placed['node_ip']}{gone}"
+        else:
+            node = f" on {died.ip}" if getattr(died, "ip", None) else ""
         return f"worker {index} (actor {died.actor_id}{node})"
 
     if cause is not None:

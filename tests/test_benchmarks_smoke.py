@@ -152,13 +152,18 @@ def test_collector_scaling_quick_writes_its_schema(tmp_path):
     report = json.loads((tmp_path / "collector_scaling.json").read_text())
     assert report["meta"]["quick"] is True and report["meta"]["versions"]["torchrl"]
     results = report["results"]
-    assert {"local_1", "local_2", "parallel_env_2", "ray_1", "ray_2"} == set(results)
+    phase1 = {"local_1", "local_2", "parallel_env_2", "ray_1", "ray_2"}
+    assert phase1 | {"local_1_phase2", "ray_2nodes_2"} == set(results)
     for name, record in results.items():
         if "skipped" in record:
             assert name.startswith("ray") and record["skipped"]
             continue
-        assert record["env_steps_per_s"] > 0 and record["ratio_to_local_1"] > 0
+        assert record["reference"] == ("local_1" if name in phase1 else "local_1_phase2")
+        assert record["env_steps_per_s"] > 0 and record["ratio_to_reference"] > 0
+        assert record["median_weight_sync_s"] > 0
         assert record["env_steps_per_cycle"] == record["workers"] * 50  # 1 FetchReach episode
+    if "skipped" not in results["ray_2nodes_2"]:
+        assert results["ray_2nodes_2"]["worker_nodes"] == 2  # spread: one worker on each node
 
 
 def test_quick_runs_never_write_over_the_committed_results():

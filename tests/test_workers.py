@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -134,6 +135,30 @@ def test_workers_episodes_stay_apart_and_use_the_current_weights(backend, reques
             interleaved.extend(steps_by_worker(batch))
         check_trajectories_stay_apart(recipe_layout, episodes=8)
         check_trajectories_stay_apart(interleaved, episodes=8)
+    finally:
+        collector.shutdown()
+
+
+def test_a_ray_worker_without_the_learners_weights_is_named(ray_cluster):
+    """Every Ray batch is checked: a worker whose weights are not the learner's (here: the
+    learner's changed and no update was sent) stops the run, naming the worker and its node."""
+    collector, actor = collector_for(config("collector.backend=ray"), deterministic=True)
+    try:
+        learner = collector.learner_digest
+        assert [w["policy"] for w in collector.workers] == [learner, learner]
+        assert {w["node_ip"] for w in collector.workers} == {"127.0.0.1"}
+        with torch.no_grad():
+            next(actor.parameters())[0, 0] += 0.5  # one weight of the learner's actor
+        stale = r"test worker {} \(node \w+ at 127\.0\.0\.1, pid \d+\) holds policy weights {}"
+        with pytest.raises(RuntimeError) as raised:
+            collector.check_weights()
+        message = str(raised.value)
+        assert re.search(stale.format(0, learner), message), message
+        assert re.search(stale.format(1, learner), message), message
+        assert message.endswith("the weight update did not reach it.")
+        assert collector.learner_digest != learner
+        collector.update_policy_weights_()  # sent: now every worker holds the new weights
+        assert [w["policy"] for w in collector.check_weights()] == [collector.learner_digest] * 2
     finally:
         collector.shutdown()
 

@@ -36,6 +36,7 @@ ray:                      # collector.backend=ray only; the learner and buffer s
                           # machine (or RAY_ADDRESS); host:port: join that head node
   connect_timeout_s: 30   # fail, naming the address, if it does not answer within this time
   cpus_per_worker: 1      # Ray CPUs each training worker reserves (test workers reserve none)
+  spread: false           # true: Ray's SPREAD strategy puts the workers on as many nodes as it can
 
 her:
   strategy: future        # future | final | episode | random
