@@ -12,8 +12,9 @@ instance, when Ray is installed). Then, in a second phase (a driver joins one Ra
 time), ``ray_2nodes_2``: 2 workers spread over the 2 worker nodes of a ``ray.cluster_utils``
 cluster on 127.0.0.1, timed beside a second ``local_1`` as that phase's reference. A cycle is
 the recipe's ``workers.collect``, interleaved round robin over a phase's setups; env steps/s =
-env steps of a cycle / its median time; the weight sync (``update_policy_weights_``) and, on
-Ray, the weight check of every batch are timed apart. Speed is reported, never asserted.
+env steps of a cycle / its median time; within it, the weight update
+(``update_policy_weights_``) and, on Ray, the check of every batch's weights are timed apart.
+Speed is reported, never asserted.
 
 Details: docs/benchmarks.md (Collection with 1 and 2 workers).
 """
@@ -49,7 +50,8 @@ QUICK = dict(env="fetch_reach", cycles=2, episodes_per_cycle=1)
 def config(
     env: str, episodes: int, workers_: int, backend: str = "local", cpus: float = 1, *extra: str
 ):
-    overrides = [*extra,
+    overrides = [
+        *extra,
         f"ray.cpus_per_worker={cpus}",
         f"env={env}",
         f"episodes_per_cycle={episodes}",
@@ -88,24 +90,27 @@ class Setup:
         self.batches = iter(self.collector)
         self.episodes = cfg.collector.num_workers * cfg.episodes_per_cycle
         self.times: list[float] = []
-        self.sync_times: list[float] = []  # update_policy_weights_ (+ Ray's weight check)
-        self.cycle_sync: list[float] = []  # their sum per timed cycle
+        self.calls: dict[str, list[float]] = {}  # seconds of each call, by method
+        self.per_cycle: dict[str, list[float]] = {}  # their sum in each timed cycle
         self.cycles = 0
-        for method in ("update_policy_weights_", "check_weights"):
+        for method in ("update_policy_weights_", "check_weights"):  # the second: Ray only
             if hasattr(self.collector, method):
-                setattr(self.collector, method, self.timed(getattr(self.collector, method)))
+                self.calls[method], self.per_cycle[method] = [], []
+                setattr(self.collector, method, self.timed(method))
 
-    def timed(self, method):
+    def timed(self, name: str):
+        method, calls = getattr(self.collector, name), self.calls[name]
+
         def call(*args, **kwargs):
             t0 = time.perf_counter()
             out = method(*args, **kwargs)
-            self.sync_times.append(time.perf_counter() - t0)
+            calls.append(time.perf_counter() - t0)
             return out
 
         return call
 
     def cycle(self, timed: bool) -> None:
-        synced = len(self.sync_times)
+        before = {name: len(calls) for name, calls in self.calls.items()}
         t0 = time.perf_counter()
         batch = workers.collect(
             self.collector,
@@ -119,7 +124,8 @@ class Setup:
         self.cycles += 1
         if timed:
             self.times.append(seconds)
-            self.cycle_sync.append(sum(self.sync_times[synced:]))
+            for name, calls in self.calls.items():
+                self.per_cycle[name].append(sum(calls[before[name] :]))
         self.steps = batch.numel()
 
     def record(self) -> dict:
@@ -130,7 +136,12 @@ class Setup:
             "median_cycle_s": median,
             "cycle_s": self.times,
             "env_steps_per_s": self.steps / median,
-            "median_weight_sync_s": statistics.median(self.cycle_sync),
+            "median_weight_update_s": statistics.median(self.per_cycle["update_policy_weights_"]),
+            "median_weight_check_s": (
+                statistics.median(self.per_cycle["check_weights"])
+                if "check_weights" in self.per_cycle
+                else None
+            ),
         }
 
 
@@ -248,7 +259,7 @@ def main() -> None:
     )
     print(
         f"{'setup':16} {'workers':>7} {'median cycle s':>14} {'env steps/s':>11} {'vs 1':>6} "
-        f"{'weight sync s':>13}"
+        f"{'weight update s':>15} {'weight check s':>14}"
     )
     for name, record in results.items():
         if "skipped" in record:
@@ -257,7 +268,8 @@ def main() -> None:
         print(
             f"{name:16} {record['workers']:>7} {record['median_cycle_s']:>14.3f} "
             f"{record['env_steps_per_s']:>11.0f} {record['ratio_to_reference']:>6.2f} "
-            f"{record['median_weight_sync_s']:>13.4f}"
+            f"{record['median_weight_update_s']:>15.4f} "
+            f"{record['median_weight_check_s'] or 0:>14.4f}"
         )
     print(f"wrote {args.out / 'collector_scaling.json'}")
 

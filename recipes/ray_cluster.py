@@ -143,9 +143,7 @@ def loopback_cluster(cpus_per_node: int, nodes: int = 2, store_mib: int = 100):
     from ray.cluster_utils import Cluster
 
     temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")
-    env = dict(
-        RAY_TMPDIR=temp, RAY_USAGE_STATS_ENABLED="0", RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0"
-    )
+    env = dict(RAY_TMPDIR=temp, RAY_USAGE_STATS_ENABLED="0", RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0")
     saved = {key: os.environ.get(key) for key in env}
     os.environ.update(env)
     node = dict(node_ip_address=LOOPBACK, object_store_memory=store_mib * 2**20)

@@ -160,7 +160,9 @@ def test_collector_scaling_quick_writes_its_schema(tmp_path):
             continue
         assert record["reference"] == ("local_1" if name in phase1 else "local_1_phase2")
         assert record["env_steps_per_s"] > 0 and record["ratio_to_reference"] > 0
-        assert record["median_weight_sync_s"] > 0
+        assert record["median_weight_update_s"] > 0
+        on_ray = name.startswith("ray")  # the recipe's Ray collectors check every batch's weights
+        assert (record["median_weight_check_s"] is not None) == on_ray
         assert record["env_steps_per_cycle"] == record["workers"] * 50  # 1 FetchReach episode
     if "skipped" not in results["ray_2nodes_2"]:
         assert results["ray_2nodes_2"]["worker_nodes"] == 2  # spread: one worker on each node
