@@ -210,6 +210,7 @@ def test_updates_per_cycle_scales_with_workers_or_follows_utd_ratio():
         ("collector.num_workers=0", "collector.num_workers=0"),
         ("collector.backend=mpi", "collector.backend='mpi'"),
         ("collector.utd_ratio=-1", "collector.utd_ratio=-1"),
+        ("ray.spread=yes", "ray.spread='yes': expected true or false"),
     ],
 )
 def test_bad_collector_keys_name_the_key(override, message):
