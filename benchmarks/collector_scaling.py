@@ -7,14 +7,15 @@ Usage::
     .venv/bin/python benchmarks/collector_scaling.py --quick --out /tmp/bench   # CI smoke size
 
 Setups: ``local_1`` (``Collector``), ``local_2`` (``MultiSyncCollector``), ``parallel_env_2``
-(``Collector`` over ``ParallelEnv(2)``), ``ray_1`` and ``ray_2`` (``RayCollector`` on a local
-instance, when Ray is installed). Then, in a second phase (a driver joins one Ray cluster at a
-time), ``ray_2nodes_2``: 2 workers spread over the 2 worker nodes of a ``ray.cluster_utils``
-cluster on 127.0.0.1, timed beside a second ``local_1`` as that phase's reference. A cycle is
-the recipe's ``workers.collect``, interleaved round robin over a phase's setups; env steps/s =
-env steps of a cycle / its median time; within it, the weight update
-(``update_policy_weights_``) and, on Ray, the check of every batch's weights are timed apart.
-Speed is reported, never asserted.
+(``Collector`` over ``ParallelEnv(2)``), ``local_1_batched`` and ``local_2_batched`` (each
+worker's episodes stepping together in one ``SerialEnv``: ``collector.batch_episodes=true``),
+``ray_1`` and ``ray_2`` (``RayCollector`` on a local instance, when Ray is installed). Then,
+in a second phase (a driver joins one Ray cluster at a time), ``ray_2nodes_2``: 2 workers
+spread over the 2 worker nodes of a ``ray.cluster_utils`` cluster on 127.0.0.1, timed beside a
+second ``local_1`` as that phase's reference. A cycle is the recipe's ``workers.collect``,
+interleaved round robin over a phase's setups; env steps/s = env steps of a cycle / its median
+time; within it, the weight update (``update_policy_weights_``) and, on Ray, the check of
+every batch's weights are timed apart. Speed is reported, never asserted.
 
 Details: docs/benchmarks.md (Collection with 1 and 2 workers).
 """
@@ -44,7 +45,8 @@ from torchrl.envs import ParallelEnv  # noqa: E402
 from torchrl.envs.utils import ExplorationType  # noqa: E402
 
 FULL = dict(env="fetch_push", cycles=20, episodes_per_cycle=2)
-QUICK = dict(env="fetch_reach", cycles=2, episodes_per_cycle=1)
+QUICK = dict(env="fetch_reach", cycles=2, episodes_per_cycle=2)
+BATCHED = "collector.batch_episodes=true"  # a worker's episodes step together in a SerialEnv
 
 
 def config(
@@ -199,6 +201,8 @@ def main() -> None:
         ("local_1", config(env, episodes, 1), recipe_collector),
         ("local_2", config(env, episodes, 2), recipe_collector),
         ("parallel_env_2", config(env, episodes, 2), parallel_env_collector),
+        ("local_1_batched", config(env, episodes, 1, "local", 1, BATCHED), recipe_collector),
+        ("local_2_batched", config(env, episodes, 2, "local", 1, BATCHED), recipe_collector),
     ]
     skipped = {}
     try:

@@ -9,18 +9,20 @@ reported as :class:`WorkerFailure` (worker, env, exit code or node) instead of a
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import time
 from collections.abc import Iterator
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from ray_cluster import PlacedRayCollector
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.collectors.distributed import RayCollector
+from torchrl.envs import SerialEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from utils import env_maker, resolve_threads
@@ -47,8 +49,9 @@ def check_collector_config(cfg: DictConfig) -> None:
         raise ValueError(f"collector.num_workers={collector.num_workers!r}: expected an int >= 1.")
     if collector.backend not in BACKENDS:
         raise ValueError(f"collector.backend={collector.backend!r}: expected one of {BACKENDS}.")
-    if not isinstance(cfg.ray.spread, bool):
-        raise ValueError(f"ray.spread={cfg.ray.spread!r}: expected true or false.")
+    for key in ("ray.spread", "collector.batch_episodes"):
+        if not isinstance(OmegaConf.select(cfg, key), bool):
+            raise ValueError(f"{key}={OmegaConf.select(cfg, key)!r}: expected true or false.")
     ratio = collector.utd_ratio
     if ratio is not None and (isinstance(ratio, bool) or not ratio > 0):
         raise ValueError(
@@ -69,7 +72,10 @@ def make_collector(
 
     Episodes never end early in these tasks (they are truncated at ``T``), so a batch of
     ``episodes·T`` frames per worker is exactly ``episodes`` whole episodes; the first and every
-    following batch start on a reset (:func:`collect`).
+    following batch start on a reset (:func:`collect`). With ``collector.batch_episodes=true``
+    each worker steps its ``episodes`` together in one ``SerialEnv`` (one policy call a step for
+    all of them); each episode stays contiguous in the flat batch, and each env gets its own seed
+    of the chain ``set_seed`` starts (as the workers do).
 
     - ``backend=local``: one worker runs in this process; ``N > 1`` workers run one env each in
       ``MultiSyncCollector`` processes (measured faster than one ``ParallelEnv``,
@@ -88,6 +94,8 @@ def make_collector(
         storing_device="cpu",
     )
     make = env_maker(cfg.env)
+    if cfg.collector.batch_episodes and episodes > 1:  # picklable for worker processes/actors
+        make = functools.partial(SerialEnv, episodes, make)
     if cfg.collector.backend == "ray":
         if device.type != "cpu":  # RayCollector ships the policy module itself to the actors
             raise ValueError(

@@ -152,7 +152,8 @@ def test_collector_scaling_quick_writes_its_schema(tmp_path):
     report = json.loads((tmp_path / "collector_scaling.json").read_text())
     assert report["meta"]["quick"] is True and report["meta"]["versions"]["torchrl"]
     results = report["results"]
-    phase1 = {"local_1", "local_2", "parallel_env_2", "ray_1", "ray_2"}
+    phase1 = {"local_1", "local_2", "parallel_env_2", "local_1_batched", "local_2_batched"}
+    phase1 |= {"ray_1", "ray_2"}
     assert phase1 | {"local_1_phase2", "ray_2nodes_2"} == set(results)
     for name, record in results.items():
         if "skipped" in record:
@@ -163,7 +164,7 @@ def test_collector_scaling_quick_writes_its_schema(tmp_path):
         assert record["median_weight_update_s"] > 0
         on_ray = name.startswith("ray")  # the recipe's Ray collectors check every batch's weights
         assert (record["median_weight_check_s"] is not None) == on_ray
-        assert record["env_steps_per_cycle"] == record["workers"] * 50  # 1 FetchReach episode
+        assert record["env_steps_per_cycle"] == record["workers"] * 100  # 2 FetchReach episodes
     if "skipped" not in results["ray_2nodes_2"]:
         assert results["ray_2nodes_2"]["worker_nodes"] == 2  # spread: one worker on each node
 

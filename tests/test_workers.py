@@ -139,6 +139,62 @@ def test_workers_episodes_stay_apart_and_use_the_current_weights(backend, reques
         collector.shutdown()
 
 
+def reset_goals(env_id: str, seed: int, envs: int) -> set[tuple[float, ...]]:
+    """The desired goals of ``envs`` fresh envs at their first reset, seeded along the chain
+    ``set_seed`` documents: ``seed`` for the first, then the "next seed" each one returns."""
+    from torchrl_ebp import make_goal_env
+
+    goals = set()
+    for _ in range(envs):
+        env = make_goal_env(env_id, stream_energy=False)
+        seed = env.set_seed(seed)
+        goals.add(tuple(env.reset()["desired_goal"].tolist()))
+        env.close()
+    return goals
+
+
+def test_a_batched_worker_seeds_each_of_its_envs_along_the_set_seed_chain():
+    """One in-process worker, ``collector.batch_episodes=true``: its two episodes step together
+    in a SerialEnv, and each is the first episode of an env seeded along ``set_seed(31)``'s
+    chain, the goals fresh envs seeded that way draw."""
+    cfg = compose("env=fetch_reach", "collector.batch_episodes=true")
+    collector, _ = collector_for(cfg, deterministic=True)
+    try:
+        batch = workers.collect(
+            collector, iter(collector), seed=31, episodes=2, role="test", env_id=cfg.env.id
+        )
+    finally:
+        collector.shutdown()
+    goals = {tuple(goal.tolist()) for goal in batch.reshape(2, T)["desired_goal"][:, 0]}
+    assert goals == reset_goals(cfg.env.id, 31, envs=2)
+
+
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_batched_episodes_are_whole_distinct_and_reproducible(backend, request):
+    """2 workers of 2 batched episodes: 4 whole episodes with 4 different goals; the same seed
+    gives the same episodes again, another seed other ones."""
+    overrides = ["collector.batch_episodes=true"]
+    if backend == "ray":
+        request.getfixturevalue("ray_cluster")
+        overrides.append("collector.backend=ray")
+    cfg = config(*overrides)
+    collector, _ = collector_for(cfg, deterministic=True)
+    batches, goals = iter(collector), []
+    try:
+        for seed in (31, 31, 32):
+            batch = workers.collect(
+                collector, batches, seed=seed, episodes=4, role="test", env_id=cfg.env.id
+            )
+            episodes = batch.reshape(4, T)  # each row one episode: it continues step by step
+            assert torch.equal(
+                episodes["next", "observation"][:, :-1], episodes["observation"][:, 1:]
+            )
+            goals.append({tuple(goal.tolist()) for goal in episodes["desired_goal"][:, 0]})
+    finally:
+        collector.shutdown()
+    assert len(goals[0]) == 4 and goals[1] == goals[0] and not goals[2] & goals[0]
+
+
 def test_a_ray_worker_without_the_learners_weights_is_named(ray_cluster):
     """Every Ray batch is checked: a worker whose weights are not the learner's (here: the
     learner's changed and no update was sent) stops the run, naming the worker and its node."""
@@ -211,6 +267,7 @@ def test_updates_per_cycle_scales_with_workers_or_follows_utd_ratio():
         ("collector.backend=mpi", "collector.backend='mpi'"),
         ("collector.utd_ratio=-1", "collector.utd_ratio=-1"),
         ("ray.spread=yes", "ray.spread='yes': expected true or false"),
+        ("collector.batch_episodes=2", "collector.batch_episodes=2: expected true or false"),
     ],
 )
 def test_bad_collector_keys_name_the_key(override, message):

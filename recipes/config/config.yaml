@@ -30,6 +30,8 @@ collector:
   backend: local          # local: in-process (1 worker) or MultiSyncCollector processes;
                           # ray: TorchRL's RayCollector actors (pip install -e '.[ray]'), see ray:
   utd_ratio: null         # DDPG updates per env step; null: `batches` per cycle per worker (SPEC §4)
+  batch_episodes: false   # true: each worker steps its batch's episodes together (one SerialEnv,
+                          # one policy call a step for all); false: one env, episode after episode
 
 ray:                      # collector.backend=ray only; the learner and buffer stay in this process
   address: null           # null: start a local Ray instance; auto: join `ray start --head` of this
