@@ -298,8 +298,10 @@ class PlacedRayCollector(RayCollector):
 
 
 def log_placement(run_dir: Path, epoch: int, *collectors) -> None:
-    """Appends where the learner and each Ray worker ran this epoch, with the weight digests
-    they held, to ``run_dir/ray_workers.jsonl`` (nothing for local collectors)."""
+    """Writes where the learner and each Ray worker ran in ``epoch``, with the weight digests
+    they held, as the last line of ``run_dir/ray_workers.jsonl`` (nothing for local
+    collectors). Lines of this or later epochs (left by a run killed before its checkpoint, then
+    resumed) are dropped first, so each epoch has one line."""
     placed = [c for c in collectors if isinstance(c, PlacedRayCollector)]
     if not placed:
         return
@@ -310,5 +312,7 @@ def log_placement(run_dir: Path, epoch: int, *collectors) -> None:
         driver=dict(node_id=ray.get_runtime_context().get_node_id(), pid=os.getpid()),
         **{c.role: dict(learner=c.learner_digest, workers=c.workers) for c in placed},
     )
-    with open(run_dir / "ray_workers.jsonl", "a") as file:
-        file.write(json.dumps(record) + "\n")
+    path = run_dir / "ray_workers.jsonl"
+    lines = path.read_text().splitlines() if path.exists() else []
+    kept = [line for line in lines if json.loads(line)["epoch"] < epoch]
+    path.write_text("".join(line + "\n" for line in [*kept, json.dumps(record)]))

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -193,6 +194,21 @@ def test_batched_episodes_are_whole_distinct_and_reproducible(backend, request):
     finally:
         collector.shutdown()
     assert len(goals[0]) == 4 and goals[1] == goals[0] and not goals[2] & goals[0]
+
+
+def test_the_placement_log_has_one_line_per_epoch_after_a_resume(tmp_path, ray_cluster):
+    """A run killed after logging epoch 3 but before its checkpoint resumes from epoch 1's and
+    logs epochs 2 and 3 again: the file keeps one line per epoch, the newest."""
+    placed = object.__new__(recipe_ray.PlacedRayCollector)  # only what log_placement reads
+    placed.role, placed.workers = "training", [dict(worker=0, node_id="n0")]
+    for epoch, digest in [(1, "a"), (2, "b"), (3, "c"), (2, "B"), (3, "C")]:
+        placed.learner_digest = digest
+        recipe_ray.log_placement(tmp_path, epoch, placed)
+    lines = (tmp_path / "ray_workers.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in lines]
+    logged = [(r["epoch"], r["training"]["learner"]) for r in records]
+    assert logged == [(1, "a"), (2, "B"), (3, "C")]
+    assert records[0]["driver"]["pid"] == os.getpid()
 
 
 def test_a_ray_worker_without_the_learners_weights_is_named(ray_cluster):
