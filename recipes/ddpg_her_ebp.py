@@ -179,7 +179,8 @@ def main(cfg: DictConfig) -> None:
             test = collect(  # [workers * eval_episodes * T]
                 evaluator,
                 test_batches,
-                seed=cfg.seed + 10**9 + progress.epoch * workers,
+                # one seed an epoch: the workers' envs take the chain set_seed starts from it
+                seed=cfg.seed + 10**9 + progress.epoch,
                 episodes=workers * cfg.eval_episodes,
                 role="test",
                 env_id=cfg.env.id,
