@@ -106,7 +106,9 @@ class HindsightPERSampler(_Hindsight, PrioritizedSampler):
             )
         if result.completed.numel():
             slots = self._index.slots_of(result.completed).to(device)
-            PrioritizedSampler.update_priority(self, slots, self.default_priority)
+            # in the trees' dtype: TorchRL's C++ trees refuse another one (dtype=torch.float64)
+            priority = torch.as_tensor(self.default_priority, dtype=self.dtype)
+            PrioritizedSampler.update_priority(self, slots, priority)
 
     @torch.no_grad()
     def update_priority(self, index, priority, *, storage: Storage | None = None) -> None:
@@ -115,7 +117,7 @@ class HindsightPERSampler(_Hindsight, PrioritizedSampler):
             return
         self._flush()
         index = torch.as_tensor(index, dtype=torch.long).reshape(-1)
-        priority = torch.as_tensor(priority)
+        priority = torch.as_tensor(priority, dtype=self.dtype)  # the C++ trees take no other
         bad = ~torch.isfinite(priority) | (priority < 0)
         if bool(bad.any()):
             raise ValueError(
@@ -235,6 +237,6 @@ class HERPrioritizedSampler(HindsightPERSampler):
             "HERPrioritizedSampler is now HindsightPERSampler (HER + PER); the old name will be "
             "removed in a later release.",
             DeprecationWarning,
-            stacklevel=2,
+            stacklevel=3,  # the caller's line: TorchRL's sampler metaclass __call__ is between
         )
         super().__init__(*args, **kwargs)
