@@ -8,6 +8,7 @@ the samplers' bookkeeping.
 from __future__ import annotations
 
 import math
+import pickle
 import re
 import sys
 from pathlib import Path
@@ -385,3 +386,98 @@ def test_random_write_sample_update_sequences_keep_every_guarantee(
                 priority[0] = injection
                 with pytest.raises(ValueError, match="priorit"):
                     rb.update_priority(last["index"], priority)
+
+
+# ---- refused and oversized writes ---------------------------------------------------------
+
+
+def _make_arm(arm, reward_fn, capacity):
+    if arm == "per":
+        return HindsightPERSampler(reward_fn, max_capacity=capacity)
+    return EnergyPrioritizedSampler(reward_fn)
+
+
+def _sampleable_slots(sampler) -> set[int]:
+    index = sampler.trajectory_index
+    return set(index.slots_of(index.sampleable()).tolist())
+
+
+@pytest.mark.parametrize("arm", ["ebp", "per"])
+def test_a_refused_write_leaves_another_envs_open_trajectory_whole(make_frames, reward_fn, arm):
+    """Env 0's episode 0 (5 steps) and env 1's episode 1 (2 steps), interleaved: the first 5
+    frames leave episode 0 open in slots 0, 2, 4. A refused write of other ids (id 2 reused
+    after its done, slots 5-8) must not give episode 0 up: its last 2 steps (slots 9, 10)
+    complete it, and exactly episodes 0 and 1 can be sampled."""
+    rb = _rb(_make_arm(arm, reward_fn, 20), capacity=20, batch_size=64)
+    frames = make_frames([[5], [2]])
+    rb.extend(frames[:5])
+    bad = make_frames([[2, 2]], first_id=2)
+    bad["collector", "traj_ids"] = torch.full((4,), 2)
+    with pytest.raises(ValueError, match=r"Trajectory ids \[2\]"):
+        rb.extend(bad)
+    rb.extend(frames[5:])
+    assert _sampleable_slots(rb.sampler) == {0, 1, 2, 3, 4, 9, 10}
+    drawn = torch.cat([rb.sample()["index"] for _ in range(20)])
+    assert set(drawn.tolist()) == {0, 1, 2, 3, 4, 9, 10}
+
+
+@pytest.mark.parametrize("arm", ["ebp", "per"])
+def test_an_oversized_keyed_write_names_the_lost_frames_and_its_trajectories_stay_out(
+    make_frames, reward_fn, arm
+):
+    """Capacity 10, one env, episodes 0 (4 steps), 1 (10) and 2 (3). An extend of the first 12
+    frames overwrote its own first 12 - 10 = 2 frames and is refused. Episode 1 began in it
+    (slots 4-9, 0, 1): when its last 2 steps come (slots 2, 3), it must still not be
+    sampleable; episode 2 (slots 4-6) is all that can be sampled."""
+    rb = _rb(_make_arm(arm, reward_fn, 10), capacity=10, batch_size=64)
+    frames = make_frames([[4, 10, 3]])
+    message = (
+        "An extend of 12 frames overflowed the storage (capacity 10): the writer overwrote its "
+        "first 2 frames within the same write, and with trajectory ids (('collector', "
+        "'traj_ids')) the sampler cannot tell which kept trajectories began there. Use a "
+        "storage larger than one extend (e.g. than the collector's frames_per_batch) or extend "
+        "in smaller chunks."
+    )
+    with pytest.raises(ValueError, match=re.escape(message)):
+        rb.extend(frames[:12])
+    rb.extend(frames[12:])
+    assert _sampleable_slots(rb.sampler) == {4, 5, 6}
+    batch = rb.sample()
+    assert set(batch["achieved_goal"][:, 0].long().tolist()) == {2}
+
+
+@pytest.mark.parametrize("arm", ["ebp", "per"])
+def test_a_first_write_with_two_done_flags_per_step_names_the_done_key(make_frames, reward_fn, arm):
+    """Done flags of shape [6, 2] (not one per step) in the first write: the error names the
+    key and the shape, for PER too (whose trees are updated while the write is refused), and
+    the 6 stored rows are never sampled."""
+    rb = _rb(_make_arm(arm, reward_fn, 20), capacity=20)
+    frames = make_frames([[3, 3]])
+    done = frames["next", "done"]
+    frames["next", "done"] = torch.cat([done, done], -1)
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            "('next', 'done') must hold one value per step (shape [N] or [N, 1]); got "
+            "per-step shape (2,)."
+        ),
+    ):
+        rb.extend(frames)
+    with pytest.raises(RuntimeError, match="holds 6 steps but no complete trajectory"):
+        rb.sample(4)
+
+
+def test_a_sampler_pickled_before_the_hook_guard_still_guards(make_frames, reward_fn):
+    """A pickle from before ``_hook_seen`` existed: unpickled, the guard starts unarmed, so
+    a buffer that never calls the relabel hook fails on its second sample, as a new one does."""
+    rb = BufferWithoutTheHook(
+        storage=LazyTensorStorage(100),
+        sampler=EnergyPrioritizedSampler(reward_fn, her_ratio=1.0),
+        batch_size=8,
+    )
+    rb.extend(make_frames([[5, 4]]))
+    del rb.sampler._hook_seen  # what an older version pickled
+    old = pickle.loads(pickle.dumps(rb))
+    old.sample()
+    with pytest.raises(RuntimeError, match="never relabeled.*_set_sample_names"):
+        old.sample()

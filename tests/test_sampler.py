@@ -686,7 +686,10 @@ def test_a_bad_energy_is_reported_at_its_own_slot_after_zero_energies(make_frame
     episode (slots 0-2) and one with a NaN energy (slots 3-5), the error names slot 3."""
     frames = make_frames([[3, 3]], energy=lambda i: [0.0, float("nan")][i])
     rb = _rb(EnergyPrioritizedSampler(reward_fn))
-    with pytest.raises(ValueError, match="got nan at storage slot 3. Compute it with"):
+    with pytest.raises(
+        ValueError,
+        match=r"got nan at storage slot 3\. Compute it with torchrl_ebp\.TrajectoryEnergy\.",
+    ):
         rb.extend(frames)
 
 
@@ -695,7 +698,9 @@ def test_per_with_every_priority_zero_asks_for_eps(make_frames, reward_fn):
     rb.extend(make_frames([[5, 5]]))
     rb.update_priority(torch.arange(10), torch.zeros(10))
     with pytest.raises(
-        RuntimeError, match="every priority is zero; keep eps > 0 so that a zero TD"
+        RuntimeError,
+        match="^HindsightPERSampler: every priority is zero; keep eps > 0 so that a zero TD error "
+        "leaves a transition drawable.$",
     ):
         rb.sample()
 
