@@ -69,6 +69,45 @@ from workers import (
 from torchrl_ebp.analysis import energy_td_correlation
 
 
+def epoch_metrics(cfg, progress, rb, loss_module, test, reward_fn) -> dict[str, float]:
+    """The logged scalars of the epoch that ``progress`` is closing: test success (and the
+    share of test episodes that start solved), the epoch's training means, the buffer's
+    trajectory energies, speeds and counters; every ``analysis.energy_td_every`` epochs the
+    energy-TD correlation of the paper's Fig. 5."""
+    workers = cfg.collector.num_workers
+    test_success, at_reset = evaluation_scores(test, reward_fn)
+    means = progress.means()
+    energy = rb.sampler.trajectory_energies(rb.storage)  # E_traj of the buffer
+    steps_per_cycle = workers * cfg.episodes_per_cycle * cfg.env.horizon
+    metrics = {
+        "test/success": test_success,
+        "test/success_at_reset": at_reset,  # episodes that start solved
+        "train/success": means["train_success"],
+        "train/loss_actor": means["loss_actor"],
+        "train/loss_critic": means["loss_critic"],
+        "train/action_l2": means["action_l2"],
+        "train/q_mean": means["q_mean"],
+        "buffer/energy_mean": energy.mean().item(),
+        "buffer/energy_max": energy.max().item(),
+        "buffer/zero_energy_fraction": (energy == 0).float().mean().item(),
+        "buffer/transitions": len(rb),
+        "time/env_steps_per_s": steps_per_cycle / means["collect_time"],
+        "time/updates_per_s": updates_per_cycle(cfg) / means["update_time"],
+        "progress/epoch": progress.epoch + 1,
+        "progress/env_steps": progress.env_steps,
+        "progress/updates": progress.updates,
+    }
+    if cfg.sampler.name == "per":
+        metrics["train/per_beta"] = rb.sampler.beta
+    every = cfg.analysis.energy_td_every
+    if every and (progress.epoch + 1) % every == 0:  # the paper's Fig. 5, on request
+        draw = torch.Generator().manual_seed(cfg.seed + progress.epoch)  # own RNG
+        metrics["analysis/energy_td_r"] = energy_td_correlation(
+            rb, loss_module, max_trajectories=cfg.analysis.trajectories, generator=draw
+        )["pearson_r"]
+    return metrics
+
+
 @hydra.main(version_base="1.3", config_path="config", config_name="config")
 def main(cfg: DictConfig) -> None:
     # ---- run directory, device, seeds: every input error is raised here, before any work
@@ -185,44 +224,15 @@ def main(cfg: DictConfig) -> None:
                 role="test",
                 env_id=cfg.env.id,
             )
-            test_success, at_reset = evaluation_scores(test, reward_fn)
-            means = progress.means()
-            energy = rb.sampler.trajectory_energies(rb.storage)  # E_traj of the buffer
-            steps_per_cycle = workers * cfg.episodes_per_cycle * cfg.env.horizon
-            metrics = {
-                "test/success": test_success,
-                "test/success_at_reset": at_reset,  # episodes that start solved
-                "train/success": means["train_success"],
-                "train/loss_actor": means["loss_actor"],
-                "train/loss_critic": means["loss_critic"],
-                "train/action_l2": means["action_l2"],
-                "train/q_mean": means["q_mean"],
-                "buffer/energy_mean": energy.mean().item(),
-                "buffer/energy_max": energy.max().item(),
-                "buffer/zero_energy_fraction": (energy == 0).float().mean().item(),
-                "buffer/transitions": len(rb),
-                "time/env_steps_per_s": steps_per_cycle / means["collect_time"],
-                "time/updates_per_s": updates / means["update_time"],
-                "time/wall": time.perf_counter() - start,
-                "progress/epoch": progress.epoch + 1,
-                "progress/env_steps": progress.env_steps,
-                "progress/updates": progress.updates,
-            }
-            if cfg.sampler.name == "per":
-                metrics["train/per_beta"] = rb.sampler.beta
-            every = cfg.analysis.energy_td_every
-            if every and (progress.epoch + 1) % every == 0:  # the paper's Fig. 5, on request
-                draw = torch.Generator().manual_seed(cfg.seed + progress.epoch)  # own RNG
-                metrics["analysis/energy_td_r"] = energy_td_correlation(
-                    rb, loss_module, max_trajectories=cfg.analysis.trajectories, generator=draw
-                )["pearson_r"]
+            metrics = epoch_metrics(cfg, progress, rb, loss_module, test, reward_fn)
+            metrics["time/wall"] = time.perf_counter() - start
             logger.log_metrics(metrics, step=progress.env_steps)
             log_placement(run_dir, progress.epoch + 1, collector, evaluator)  # Ray only
             progress.epoch, progress.cycle, progress.epoch_sums = progress.epoch + 1, 0, {}
             summary = dict(
                 epoch=progress.epoch,
                 steps=progress.env_steps,
-                success=f"{test_success:.3f}",
+                success=f"{metrics['test/success']:.3f}",
                 sps=f"{metrics['time/env_steps_per_s']:.0f}",
                 ups=f"{metrics['time/updates_per_s']:.0f}",
             )

@@ -97,28 +97,7 @@ def make_collector(
     if cfg.collector.batch_episodes and episodes > 1:  # picklable for worker processes/actors
         make = functools.partial(SerialEnv, episodes, make)
     if cfg.collector.backend == "ray":
-        if device.type != "cpu":  # RayCollector ships the policy module itself to the actors
-            raise ValueError(
-                f"collector.backend=ray needs the learner on the CPU (device=cpu), got "
-                f"device={device}: the Ray workers run a copy of the learner's policy on their "
-                "CPUs and take its weights from it. Use device=cpu, or backend=local."
-            )
-        cpus = 0 if deterministic else cfg.ray.cpus_per_worker
-        _check_ray_room(cfg, workers * cpus)
-        remote = dict(num_cpus=cpus, num_gpus=0, memory=None)
-        if cfg.ray.spread:
-            remote["scheduling_strategy"] = "SPREAD"
-        return PlacedRayCollector(
-            [make] * workers,
-            policy,
-            role="test" if deterministic else "training",
-            total_frames=2**62,  # RayCollector has no "endless" (-1)
-            sync=True,
-            collector_class=Collector,
-            collector_kwargs=dict(policy_device="cpu", auto_register_policy_transforms=False),
-            remote_configs=remote,
-            **kwargs,
-        )
+        return _ray_collector(cfg, make, policy, deterministic, device, **kwargs)
     local = dict(
         total_frames=-1,
         policy_device=device,
@@ -135,6 +114,33 @@ def make_collector(
         num_threads=resolve_threads(cfg.threads),  # of this process; each worker gets one
         weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
         **local,
+    )
+
+
+def _ray_collector(cfg, make, policy, deterministic: bool, device, **kwargs) -> PlacedRayCollector:
+    """``collector.num_workers`` Ray actors of ``make`` (see :func:`make_collector`)."""
+    if device.type != "cpu":  # RayCollector ships the policy module itself to the actors
+        raise ValueError(
+            f"collector.backend=ray needs the learner on the CPU (device=cpu), got "
+            f"device={device}: the Ray workers run a copy of the learner's policy on their "
+            "CPUs and take its weights from it. Use device=cpu, or backend=local."
+        )
+    workers = cfg.collector.num_workers
+    cpus = 0 if deterministic else cfg.ray.cpus_per_worker
+    _check_ray_room(cfg, workers * cpus)
+    remote = dict(num_cpus=cpus, num_gpus=0, memory=None)
+    if cfg.ray.spread:
+        remote["scheduling_strategy"] = "SPREAD"
+    return PlacedRayCollector(
+        [make] * workers,
+        policy,
+        role="test" if deterministic else "training",
+        total_frames=2**62,  # RayCollector has no "endless" (-1)
+        sync=True,
+        collector_class=Collector,
+        collector_kwargs=dict(policy_device="cpu", auto_register_policy_transforms=False),
+        remote_configs=remote,
+        **kwargs,
     )
 
 
