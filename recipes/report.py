@@ -158,8 +158,12 @@ def report_env(
     if budgets is not None:
         import report_stats
 
-        stats = report_stats.arm_stats(runs, budgets)
+        kept, left_out = report_stats.runs_reaching(runs, max(budgets)) if budgets else (runs, [])
+        stats = report_stats.arm_stats(kept, budgets)
         text += "\n" + report_stats.stats_markdown(stats, env_dir.name)
+        if left_out:
+            text += f"\nLeft out of these statistics, short of {max(budgets):.0f} env steps: "
+            text += ", ".join(left_out) + ".\n"
         report_stats.plot_stats(stats, env_dir.name, out_dir / env_dir.name / "stats.png")
     (out_dir / env_dir.name / "report.md").write_text(text)
     return text

@@ -33,6 +33,23 @@ def score_matrix(runs: list[dict], grid: np.ndarray) -> np.ndarray:
     return scores
 
 
+def runs_reaching(runs: dict[str, list[dict]], budget: float) -> tuple[dict, list[str]]:
+    """The runs that reached ``budget`` env steps, by arm (arms with none are dropped), and
+    ``"ARM seedK (last step)"`` for each run left out: statistics at a budget a run has not
+    reached would score it by its last evaluations instead. When no run reached it, every run
+    is kept (``arm_stats`` then falls back to the last common step)."""
+    kept: dict[str, list[dict]] = {}
+    left_out = []
+    for arm, arm_runs in runs.items():
+        for run in arm_runs:
+            if run["steps"][-1] >= budget:
+                kept.setdefault(arm, []).append(run)
+            else:
+                name = f"{LABELS.get(arm, arm)} {run.get('seed', '?')}"
+                left_out.append(f"{name} ({run['steps'][-1]:.0f})")
+    return (kept, left_out) if kept else (runs, [])
+
+
 def iqm_per_budget(scores: np.ndarray) -> np.ndarray:
     """``[budgets]``: the IQM over runs of ``scores`` ``[runs, 1, budgets]`` at each budget."""
     from rliable import metrics

@@ -56,3 +56,17 @@ def test_budgets_past_the_runs_fall_back_to_the_last_common_step(tmp_path):
     assert stats["ebp"]["p_improve"][10000.0][0] == pytest.approx(1.0)
     report_stats.plot_stats(stats, "toy", tmp_path / "stats.png")
     assert (tmp_path / "stats.png").stat().st_size > 0
+
+
+def test_runs_short_of_the_largest_budget_are_left_out_and_named():
+    """A 150k-step arm and a partial run do not enter statistics at 300k: scoring them there
+    would use their last evaluations. With no run at the budget, all are kept."""
+    long_steps = np.arange(1, 61) * 5000.0
+    full = {"steps": long_steps, "success": np.zeros(60), "seed": "seed1"}
+    partial = {"steps": long_steps[:45], "success": np.zeros(45), "seed": "seed5"}
+    short = {"steps": long_steps[:30], "success": np.zeros(30), "seed": "seed1"}
+    runs = {"uniform": [full, partial], "ebp": [full], "bare": [short]}
+    kept, left_out = report_stats.runs_reaching(runs, 300_000.0)
+    assert kept == {"uniform": [full], "ebp": [full]}
+    assert left_out == ["HER seed5 (225000)", "bare PyTorch DDPG+HER seed1 (150000)"]
+    assert report_stats.runs_reaching(runs, 400_000.0) == (runs, [])
