@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import random
@@ -120,6 +121,7 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
             "to extend it."
         )
     saved, now = checkpoint["config"], OmegaConf.to_container(cfg, resolve=True)
+    saved = _with_added_keys(saved)
     diff = [
         f"{key}: {saved_value!r} (checkpoint) != {now_value!r} (now)"
         for key, saved_value, now_value in _flat_diff(saved, now)
@@ -132,6 +134,21 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
             f"only {', '.join(RESUMABLE_KEYS)} may change:\n  " + "\n  ".join(diff)
         )
     return run_dir, checkpoint
+
+
+# Keys added to the config after runs were saved, with the value that means what those runs
+# did: a checkpoint without one is compared as if it had that value.
+ADDED_KEYS = {("collector", "batch_episodes"): False}
+
+
+def _with_added_keys(saved: dict) -> dict:
+    saved = copy.deepcopy(saved)
+    for path, value in ADDED_KEYS.items():
+        node = saved
+        for key in path[:-1]:
+            node = node.setdefault(key, {})
+        node.setdefault(path[-1], value)
+    return saved
 
 
 def _flat_diff(a: dict, b: dict, prefix: str = ""):

@@ -299,20 +299,29 @@ class PlacedRayCollector(RayCollector):
 
 def log_placement(run_dir: Path, epoch: int, *collectors) -> None:
     """Writes where the learner and each Ray worker ran in ``epoch``, with the weight digests
-    they held, as the last line of ``run_dir/ray_workers.jsonl`` (nothing for local
-    collectors). Lines of this or later epochs (left by a run killed before its checkpoint, then
-    resumed) are dropped first, so each epoch has one line."""
+    they held, as the last line of ``run_dir/ray_workers.jsonl``. Lines of this or later epochs
+    (left by a run killed before its checkpoint, then resumed, on Ray or not) are dropped
+    first, so each epoch has at most one line; local collectors add none."""
     placed = [c for c in collectors if isinstance(c, PlacedRayCollector)]
-    if not placed:
-        return
-    import ray
-
-    record = dict(
-        epoch=epoch,
-        driver=dict(node_id=ray.get_runtime_context().get_node_id(), pid=os.getpid()),
-        **{c.role: dict(learner=c.learner_digest, workers=c.workers) for c in placed},
-    )
     path = run_dir / "ray_workers.jsonl"
-    lines = path.read_text().splitlines() if path.exists() else []
-    kept = [line for line in lines if json.loads(line)["epoch"] < epoch]
-    path.write_text("".join(line + "\n" for line in [*kept, json.dumps(record)]))
+    if not placed and not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            if json.loads(line)["epoch"] < epoch:
+                kept.append(line)
+        except (ValueError, KeyError, TypeError):  # a line cut by a kill: dropped
+            continue
+    if placed:
+        import ray
+
+        record = dict(
+            epoch=epoch,
+            driver=dict(node_id=ray.get_runtime_context().get_node_id(), pid=os.getpid()),
+            **{c.role: dict(learner=c.learner_digest, workers=c.workers) for c in placed},
+        )
+        kept.append(json.dumps(record))
+    partial = path.with_suffix(".jsonl.tmp")
+    partial.write_text("".join(line + "\n" for line in kept))
+    os.replace(partial, path)  # a kill leaves the old file or the new one, never half of one

@@ -269,18 +269,13 @@ def _dead_actors(collector: RayCollector, err: BaseException, actors: list[str])
     while cause is not None and not isinstance(cause, ray.exceptions.RayActorError):
         cause = cause.__cause__ or cause.__context__
 
-    try:
-        alive = {node["NodeID"]: node["Alive"] for node in ray.nodes()}
-    except Exception:  # the head is gone too: say nothing of the nodes
-        alive = None
-
     def name(died: ray.exceptions.RayActorError) -> str:
         index = actors.index(died.actor_id) if died.actor_id in actors else "?"
         placed = None
         if isinstance(collector, PlacedRayCollector):
             placed = collector.node_of(died.actor_id)
         if placed is not None:  # where it ran, as it said at its last weight check
-            gone = ", which left the cluster" if alive and not alive.get(placed["node_id"]) else ""
+            gone = ", which left the cluster" if _node_gone(placed["node_id"]) else ""
             node = f" on node {placed['node_id']} at {placed['node_ip']}{gone}"
         else:
             node = f" on {died.ip}" if getattr(died, "ip", None) else ""
@@ -297,6 +292,17 @@ def _dead_actors(collector: RayCollector, err: BaseException, actors: list[str])
         except ray.exceptions.GetTimeoutError:
             dead.append(f"worker {index} (actor {actor._actor_id.hex()}: no answer in 30 s)")
     return dead
+
+
+def _node_gone(node_id: str) -> bool:
+    """Whether the cluster lists ``node_id`` as dead (``False`` when it cannot say)."""
+    import ray
+
+    try:
+        nodes = ray.nodes()
+    except Exception:  # the head is gone too: say nothing of the nodes
+        return False
+    return any(node["NodeID"] == node_id and not node["Alive"] for node in nodes)
 
 
 def _failure_message(

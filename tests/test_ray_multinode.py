@@ -20,10 +20,12 @@ from __future__ import annotations
 import json
 import os
 import re
+import selectors
 import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -91,20 +93,26 @@ def test_spread_workers_run_on_the_worker_nodes_with_the_learners_weights(tmp_pa
     assert records[0]["training"]["learner"] != records[1]["training"]["learner"]
 
 
-def start_and_wait_for_a_cycle(args: list[str]) -> tuple[subprocess.Popen, str]:
+def start_and_wait_for_a_cycle(args: list[str], within: float = 300):
+    """Starts the recipe and returns ``(proc, output so far)`` once its first cycle is done;
+    fails (killing it) if that takes longer than ``within`` seconds."""
     proc = subprocess.Popen(
         [sys.executable, str(RECIPE), *args],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
-        text=True,
     )
-    seen = ""
-    while "| 1/" not in seen:  # the first cycle is done and checkpointable
-        chunk = proc.stdout.read(1)
-        assert chunk, f"the run ended before its first cycle: {seen[-2000:]}"
-        seen += chunk
-    return proc, seen
+    seen, deadline = b"", time.monotonic() + within
+    with selectors.DefaultSelector() as selector:
+        selector.register(proc.stdout, selectors.EVENT_READ)
+        while b"| 1/" not in seen:  # the first cycle is done and checkpointable
+            if not selector.select(timeout=max(deadline - time.monotonic(), 0)):
+                proc.kill()
+                pytest.fail(f"no first cycle within {within:g} s: {seen[-2000:]!r}")
+            chunk = os.read(proc.stdout.fileno(), 4096)  # unbuffered: select sees all of it
+            assert chunk, f"the run ended before its first cycle: {seen[-2000:]!r}"
+            seen += chunk
+    return proc, seen.decode(errors="replace")
 
 
 @pytest.mark.parametrize("cluster", [1], indirect=True)  # 1 CPU a node: a worker on each
@@ -113,9 +121,12 @@ def test_a_lost_node_is_named_and_the_run_resumes_on_the_nodes_left(tmp_path, cl
     schedule = ["cycles=10", "batches=2", "eval_episodes=2", "buffer_size=20000"]
     args = on_cluster(cluster, run_dir, "epochs=2", *schedule, "collector.num_workers=2")
     proc, seen = start_and_wait_for_a_cycle(args)
-    lost = sorted(cluster.worker_nodes, key=lambda node: node.node_id)[0]
-    cluster.remove_node(lost)
-    output = seen + proc.communicate(timeout=300)[0]
+    try:
+        lost = sorted(cluster.worker_nodes, key=lambda node: node.node_id)[0]
+        cluster.remove_node(lost)
+        output = seen + proc.communicate(timeout=300)[0].decode(errors="replace")
+    finally:
+        proc.kill()  # a no-op once it has exited
     assert proc.returncode == 1, output[-3000:]
     message = re.search(
         r"training collector: worker (\d) \(actor \w+ on node (\w+) at ([\d.]+)"
@@ -191,7 +202,7 @@ def test_the_documented_cluster_commands_run_end_to_end_on_loopback(tmp_path, ra
     env = dict(os.environ)
     env["PATH"] = f"{Path(sys.executable).parent}:{env['PATH']}"  # this venv's python and ray
     out = subprocess.run(
-        ["unshare", "-rnpf", "--mount-proc", "bash", "-c", script],
+        ["unshare", "-rnpf", "--mount-proc", "--kill-child", "bash", "-c", script],
         cwd=ROOT,
         env=env,
         capture_output=True,

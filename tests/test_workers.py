@@ -204,11 +204,16 @@ def test_the_placement_log_has_one_line_per_epoch_after_a_resume(tmp_path, ray_c
     for epoch, digest in [(1, "a"), (2, "b"), (3, "c"), (2, "B"), (3, "C")]:
         placed.learner_digest = digest
         recipe_ray.log_placement(tmp_path, epoch, placed)
-    lines = (tmp_path / "ray_workers.jsonl").read_text().splitlines()
-    records = [json.loads(line) for line in lines]
+    path = tmp_path / "ray_workers.jsonl"
+    records = [json.loads(line) for line in path.read_text().splitlines()]
     logged = [(r["epoch"], r["training"]["learner"]) for r in records]
     assert logged == [(1, "a"), (2, "B"), (3, "C")]
     assert records[0]["driver"]["pid"] == os.getpid()
+    # a line cut by a kill is dropped; a resume from epoch 1 on local workers drops 2 and 3
+    path.write_text(path.read_text() + '{"epoch": 4, "trai')
+    recipe_ray.log_placement(tmp_path, 2)  # no Ray collector
+    assert [json.loads(line)["epoch"] for line in path.read_text().splitlines()] == [1]
+    assert not path.with_suffix(".jsonl.tmp").exists()
 
 
 def test_a_ray_worker_without_the_learners_weights_is_named(ray_cluster):
