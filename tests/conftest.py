@@ -11,6 +11,7 @@ loopback by what they are given: 127.0.0.1 addresses and ``RAY_USAGE_STATS_ENABL
 from __future__ import annotations
 
 import ipaddress
+import math
 import os
 import socket
 
@@ -68,6 +69,26 @@ def goal_frames(episodes: list[list[int]], *, first_id: int = 0, energy=None) ->
         },
         [n],
     )
+
+
+def chi2_critical(df: int, z: float = 3.719) -> float:
+    """Upper quantile of chi2(df) at the normal quantile ``z`` (3.719: p = 1e-4).
+
+    Wilson-Hilferty: (chi2/df)^(1/3) is close to normal with mean 1 - 2/(9 df) and variance
+    2/(9 df); the quantile is within 1% of the exact one for df >= 3 (scipy is not installed).
+    """
+    a = 2 / (9 * df)
+    return df * (1 - a + z * math.sqrt(a)) ** 3
+
+
+def chi2(counts: torch.Tensor, probs: torch.Tensor) -> tuple[float, float]:
+    """Pearson's statistic over the cells with a positive probability, and its critical value."""
+    counts, probs = counts.double(), probs.double()
+    keep = probs > 0
+    n = counts.sum()
+    expected = n * probs[keep] / probs[keep].sum()
+    stat = ((counts[keep] - expected) ** 2 / expected).sum().item()
+    return stat, chi2_critical(int(keep.sum()) - 1)
 
 
 def goal_reward(achieved_goal: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:

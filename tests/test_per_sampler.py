@@ -4,10 +4,9 @@ trajectory leaves the tree, and the deprecated name's warning."""
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
+from conftest import chi2
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 import torchrl_ebp.per
@@ -23,17 +22,6 @@ def _rb(sampler, capacity, seed=0):
 def _tree(rb, capacity) -> list[float]:
     rb.sampler._flush()
     return rb.sampler._sum_tree[torch.arange(capacity)].tolist()
-
-
-def _chi2_below_critical(counts: torch.Tensor, probs: torch.Tensor) -> bool:
-    """Pearson's chi2 over the positive cells against its p = 1e-4 quantile (Wilson-Hilferty)."""
-    keep = probs > 0
-    counts, probs = counts[keep].double(), probs[keep].double()
-    expected = counts.sum() * probs / probs.sum()
-    stat = ((counts - expected) ** 2 / expected).sum().item()
-    df = int(keep.sum()) - 1
-    a = 2 / (9 * df)
-    return stat < df * (1 - a + 3.719 * math.sqrt(a)) ** 3
 
 
 def test_the_default_alpha_and_beta_are_the_papers(make_frames, reward_fn):
@@ -60,7 +48,8 @@ def test_eps_keeps_a_zero_td_error_drawable_at_its_value(make_frames, reward_fn)
     expected = torch.where(batch["index"] < 4, 1.0, 0.5).float()
     torch.testing.assert_close(batch["priority_weight"], expected)
     counts = torch.bincount(batch["index"], minlength=8)
-    assert _chi2_below_critical(counts, torch.tensor([0.5] * 4 + [2.0] * 4))
+    stat, critical = chi2(counts, torch.tensor([0.5] * 4 + [2.0] * 4))
+    assert stat < critical, (stat, critical)
 
 
 def test_float64_trees_keep_float64_priorities(make_frames, reward_fn):
@@ -101,9 +90,10 @@ def test_per_samples_when_the_priorities_sum_to_less_than_one(make_frames, rewar
     batch = rb.sample(4000)
     expected = torch.where(batch["index"] < 4, 0.757858, 1.0).float()
     torch.testing.assert_close(batch["priority_weight"], expected)
-    assert _chi2_below_critical(
+    stat, critical = chi2(
         torch.bincount(batch["index"], minlength=8), torch.tensor([2.0] * 4 + [1.0] * 4)
     )
+    assert stat < critical, (stat, critical)
 
 
 def _forced_redraw_batch(make_frames, reward_fn, monkeypatch, global_seed):
@@ -145,7 +135,8 @@ def test_draws_on_a_zero_priority_slot_are_redrawn_by_priority(make_frames, rewa
     index = batch["index"]
     assert set(index.tolist()) == {1, 3, 5, 7}
     counts = torch.bincount(index, minlength=8)
-    assert _chi2_below_critical(counts, torch.tensor([0, 2, 0, 2, 0, 0.5, 0, 0.5]))
+    stat, critical = chi2(counts, torch.tensor([0, 2, 0, 2, 0, 0.5, 0, 0.5]))
+    assert stat < critical, (stat, critical)
     expected = torch.where((index == 1) | (index == 3), 0.5, 1.0).float()
     torch.testing.assert_close(batch["priority_weight"], expected)
     again = _forced_redraw_batch(make_frames, reward_fn, monkeypatch, global_seed=2)
@@ -170,7 +161,8 @@ def test_p_min_leaves_with_the_overwritten_trajectory(make_frames, reward_fn):
     expected = torch.where(index < 8, 1.0, 0.5).float()
     torch.testing.assert_close(batch["priority_weight"], expected)
     counts = torch.bincount(index, minlength=11)
-    assert _chi2_below_critical(counts, torch.tensor([0.0] * 4 + [1.0] * 4 + [4.0] * 3))
+    stat, critical = chi2(counts, torch.tensor([0.0] * 4 + [1.0] * 4 + [4.0] * 3))
+    assert stat < critical, (stat, critical)
 
 
 def test_the_old_name_warns_at_the_callers_line_with_the_new_name(reward_fn):

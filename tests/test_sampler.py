@@ -8,6 +8,7 @@ import warnings
 
 import pytest
 import torch
+from conftest import chi2
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from torchrl.data import (
@@ -33,26 +34,6 @@ def _rb(
 
 def _traj(batch):
     return batch["achieved_goal"][:, 0].long()
-
-
-def _chi2_critical(df: int, z: float = 3.719) -> float:
-    """Upper quantile of chi2(df) at the normal quantile ``z`` (3.719: p = 1e-4).
-
-    Wilson-Hilferty: (chi2/df)^(1/3) is close to normal with mean 1 - 2/(9 df) and variance
-    2/(9 df); the quantile is within 1% of the exact one for df >= 3 (scipy is not installed).
-    """
-    a = 2 / (9 * df)
-    return df * (1 - a + z * math.sqrt(a)) ** 3
-
-
-def _chi2(counts: torch.Tensor, probs: torch.Tensor) -> tuple[float, float]:
-    """Pearson's statistic over the cells with a positive probability, and its critical value."""
-    counts, probs = counts.double(), probs.double()
-    keep = probs > 0
-    n = counts.sum()
-    expected = n * probs[keep] / probs[keep].sum()
-    stat = ((counts[keep] - expected) ** 2 / expected).sum().item()
-    return stat, _chi2_critical(int(keep.sum()) - 1)
 
 
 def _energy_of(energies):
@@ -90,7 +71,7 @@ def test_trajectory_frequencies(make_frames, reward_fn, kwargs, priority):
         # which zero-energy trajectory gets which last rank is arbitrary: pool them
         counts = torch.cat([counts[~zeros], counts[zeros].sum(0, keepdim=True)])
         probs = torch.cat([probs[~zeros], probs[zeros].sum(0, keepdim=True)])
-    stat, critical = _chi2(counts, probs)
+    stat, critical = chi2(counts, probs)
     assert stat < critical
     assert (counts[probs == 0] == 0).all()  # zero priority: never drawn
     if not kwargs:
@@ -108,7 +89,7 @@ def test_steps_uniform_within_trajectory(make_frames, reward_fn):
     probs = torch.zeros(24, dtype=torch.float64)
     for i in range(3):
         probs[i * 8 : i * 8 + lengths[i]] = energy[i] / energy.sum() / lengths[i]
-    stat, critical = _chi2(counts, probs)
+    stat, critical = chi2(counts, probs)
     assert stat < critical
     assert (counts[probs == 0] == 0).all()
 
@@ -121,7 +102,7 @@ def test_all_zero_energies_fall_back_to_uniform_and_warn_once(make_frames, rewar
         rb.sample(10)
     assert len([w for w in record if "zero energy" in str(w.message)]) == 1
     assert not torch.isnan(batch["next", "reward"]).any()
-    stat, critical = _chi2(counts, torch.ones(11))
+    stat, critical = chi2(counts, torch.ones(11))
     assert stat < critical
     # once a trajectory has energy, it gets all the mass
     rb.extend(make_frames([[4]], first_id=20, energy=lambda i: 2.0))
@@ -484,7 +465,7 @@ def test_per_priorities(make_frames, reward_fn):
     batch = rb.sample(4000)
     assert set(_traj(batch).tolist()) == {0, 1}
     # new transitions enter at the max priority: uniform over the 10 complete steps
-    stat, critical = _chi2(torch.bincount(batch["index"], minlength=10), torch.ones(10))
+    stat, critical = chi2(torch.bincount(batch["index"], minlength=10), torch.ones(10))
     assert stat < critical
     assert torch.allclose(batch["priority_weight"], torch.ones(4000))
     # the learner's priorities change the distribution; updates to open slots are ignored
@@ -492,14 +473,14 @@ def test_per_priorities(make_frames, reward_fn):
     counts = torch.bincount(rb.sample(20_000)["index"], minlength=12)
     probs = torch.ones(12)
     probs[3], probs[10:] = 9.0, 0.0
-    stat, critical = _chi2(counts, probs)
+    stat, critical = chi2(counts, probs)
     assert stat < critical and counts[10:].sum() == 0
     # traj 2 completes at the max priority seen (100 was rejected, so 9)
     rb.extend(frames[12:15])
     counts = torch.bincount(rb.sample(20_000)["index"], minlength=15)
     probs = torch.ones(15)
     probs[3], probs[10:15] = 9.0, 9.0
-    stat, critical = _chi2(counts, probs)
+    stat, critical = chi2(counts, probs)
     assert stat < critical
     # wrapping over slots 0-9 removes trajectories 0 and 1 for good
     rb.extend(frames[15:40])
@@ -535,7 +516,7 @@ def test_per_refuses_priorities_that_are_not_finite_and_nonnegative(make_frames,
     # nothing was applied: still uniform over the 20 steps, and sampling goes on
     after = torch.bincount(rb.sample(4000)["index"], minlength=20)
     assert (after > 0).all() and (before > 0).all()
-    stat, critical = _chi2(after, torch.ones(20))
+    stat, critical = chi2(after, torch.ones(20))
     assert stat < critical
 
 

@@ -5,13 +5,13 @@ out by hand in each test."""
 
 from __future__ import annotations
 
-import math
 import pickle
 import re
 import warnings
 
 import pytest
 import torch
+from conftest import chi2
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_ebp import EnergyPrioritizedSampler, HindsightPERSampler
@@ -52,17 +52,6 @@ def _traj(batch) -> torch.Tensor:
     return batch["achieved_goal"][:, 0].long()
 
 
-def _chi2_below_critical(counts: torch.Tensor, probs: torch.Tensor) -> bool:
-    """Pearson's chi2 over the positive cells against its p = 1e-4 quantile (Wilson-Hilferty)."""
-    keep = probs > 0
-    counts, probs = counts[keep].double(), probs[keep].double()
-    expected = counts.sum() * probs / probs.sum()
-    stat = ((counts - expected) ** 2 / expected).sum().item()
-    df = int(keep.sum()) - 1
-    a = 2 / (9 * df)
-    return stat < df * (1 - a + 3.719 * math.sqrt(a)) ** 3
-
-
 # ---- HER + PER ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("how", ["dumps", "state_dict", "pickle"])
 def test_per_priorities_weights_and_max_priority_come_back_exactly(
@@ -100,7 +89,8 @@ def test_per_priorities_weights_and_max_priority_come_back_exactly(
     assert set(index.tolist()) <= set(range(8))
     expected = torch.where(index < 4, 2**-0.5, 1.0).float()
     torch.testing.assert_close(batch["priority_weight"], expected)
-    assert _chi2_below_critical(torch.bincount(index, minlength=8), torch.tensor(before[:8]))
+    stat, critical = chi2(torch.bincount(index, minlength=8), torch.tensor(before[:8]))
+    assert stat < critical, (stat, critical)
 
     for target in (rb, copy):  # episode 2 completes on both
         target.extend(frames[11:])
