@@ -70,6 +70,18 @@ def collector_for(cfg, deterministic: bool):
     return collector, actor
 
 
+def one_batch(cfg, *, deterministic: bool, seed: int):
+    """The first batch of a fresh collector of ``cfg`` (2 episodes per worker), seeded."""
+    collector, _ = collector_for(cfg, deterministic=deterministic)
+    role = "test" if deterministic else "training"
+    try:
+        return workers.collect(
+            collector, iter(collector), seed=seed, episodes=2, role=role, env_id=cfg.env.id
+        )
+    finally:
+        collector.shutdown()
+
+
 def steps_by_worker(batch):
     """``[2·E·T]`` worker-contiguous frames -> interleaved step by step, as a ``ParallelEnv``
     flattened in time order would give them."""
@@ -159,13 +171,7 @@ def test_a_batched_worker_seeds_each_of_its_envs_along_the_set_seed_chain():
     in a SerialEnv, and each is the first episode of an env seeded along ``set_seed(31)``'s
     chain, the goals fresh envs seeded that way draw."""
     cfg = compose("env=fetch_reach", "collector.batch_episodes=true")
-    collector, _ = collector_for(cfg, deterministic=True)
-    try:
-        batch = workers.collect(
-            collector, iter(collector), seed=31, episodes=2, role="test", env_id=cfg.env.id
-        )
-    finally:
-        collector.shutdown()
+    batch = one_batch(cfg, deterministic=True, seed=31)
     goals = {tuple(goal.tolist()) for goal in batch.reshape(2, T)["desired_goal"][:, 0]}
     assert goals == reset_goals(cfg.env.id, 31, envs=2)
 
@@ -247,13 +253,7 @@ def test_the_recipe_adds_the_energy_the_streaming_env_transform_computes():
     from torchrl_ebp import make_goal_env
 
     cfg = compose("env=fetch_reach", "collector.num_workers=1")  # goal: the moving gripper
-    collector, _ = collector_for(cfg, deterministic=False)
-    try:
-        batch = workers.collect(
-            collector, iter(collector), seed=11, episodes=2, role="training", env_id=cfg.env.id
-        )
-    finally:
-        collector.shutdown()
+    batch = one_batch(cfg, deterministic=False, seed=11)
     assert ("next", "trajectory_energy") not in batch.keys(True)
     batch = utils.make_energy(cfg.env)(workers.number_episodes(batch, first_id=0))
     streamed = make_goal_env(cfg.env.id)  # the env transform, preset of the same env
