@@ -130,24 +130,40 @@ def _ray_on_loopback(active: bool = True):
 
 
 @contextmanager
+def private_ray_env(**extra: str):
+    """Sets, for the block, what every Ray process started in it inherits: a temp dir of its
+    own (short, for Ray's socket paths, which must fit 107 bytes; ``ray.address=auto`` then
+    finds only the cluster started there), no usage stats, and ``extra``. Yields the temp dir;
+    restores the environment and removes the dir at the end."""
+    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")
+    env = dict(RAY_TMPDIR=temp, RAY_USAGE_STATS_ENABLED="0", **extra)
+    saved = {key: os.environ.get(key) for key in env}
+    os.environ.update(env)
+    try:
+        yield temp
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+@contextmanager
 def loopback_cluster(cpus_per_node: int, nodes: int = 2, store_mib: int = 100):
     """A several-node Ray cluster on this machine, for tests and benchmarks: a head without
     CPUs (the driver's node) and ``nodes`` worker nodes of ``cpus_per_node`` CPUs, each its own
     raylet and object store (``ray.cluster_utils.Cluster``), all on 127.0.0.1. Yields the
     ``Cluster``; shut down, with its private temp dir, at the end.
 
-    Set for the block and inherited by every node and driver started in it: a temp dir of its
-    own (short, for Ray's socket paths; ``auto`` finds this cluster only), no usage stats, and
-    no lookup of this host's interface address (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``).
+    Every node and driver started in the block inherits :func:`private_ray_env` and no lookup
+    of this host's interface address (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``).
     """
     from ray.cluster_utils import Cluster
 
-    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")
-    env = dict(RAY_TMPDIR=temp, RAY_USAGE_STATS_ENABLED="0", RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0")
-    saved = {key: os.environ.get(key) for key in env}
-    os.environ.update(env)
     node = dict(node_ip_address=LOOPBACK, object_store_memory=store_mib * 2**20)
-    try:
+    with private_ray_env(RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0"):
         with _ray_on_loopback():
             cluster = Cluster(
                 initialize_head=True,
@@ -162,13 +178,6 @@ def loopback_cluster(cpus_per_node: int, nodes: int = 2, store_mib: int = 100):
             yield cluster
         finally:
             cluster.shutdown()
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-        shutil.rmtree(temp, ignore_errors=True)
 
 
 def _check_ray_constants() -> None:

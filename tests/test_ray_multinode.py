@@ -21,10 +21,8 @@ import json
 import os
 import re
 import selectors
-import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -48,13 +46,10 @@ def cluster(request):
 
 
 @pytest.fixture
-def ray_env(monkeypatch):
-    """A private, short Ray temp dir (its socket paths must fit 107 bytes); no usage stats."""
-    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")
-    monkeypatch.setenv("RAY_TMPDIR", temp)
-    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
-    yield temp
-    shutil.rmtree(temp, ignore_errors=True)
+def ray_env():
+    """A private, short Ray temp dir and no usage stats (``recipe_ray.private_ray_env``)."""
+    with recipe_ray.private_ray_env() as temp:
+        yield temp
 
 
 def on_cluster(cluster: Cluster, run_dir: Path, *overrides: str) -> list[str]:
