@@ -64,64 +64,95 @@ def max_action(env: TransformedEnv) -> float:
     return max_u
 
 
-def make_agent(cfg: DictConfig, env: TransformedEnv, device: torch.device):
-    """Actor, critic and the exploration policy, all reading raw ``observation``/``desired_goal``.
-
-    - actor  ``π(o, g) = max_u·tanh(MLP([ô, ĝ]))``: ``[B, O], [B, G] -> action [B, A]``;
-    - critic ``Q(o, g, a) = MLP([ô, ĝ, a/max_u])``: ``-> state_action_value [B, 1]``;
-    - exploration: ``π + N(0, (noise_eps·max_u)²)`` clipped to the action bounds, then with
-      probability ``random_eps`` a uniform random action (``EGreedyModule`` on a continuous spec).
-
-    ``ô``, ``ĝ`` are :class:`~torchrl_ebp.normalizers.RunningNormalizer` outputs; the two
-    normalisers are shared by actor and critic (and, through the loss, their targets).
-
-    Returns:
-        ``actor, critic, exploration_policy, (obs_normalizer, goal_normalizer)``.
-    """
-    action_spec, max_u = env.action_spec_unbatched, max_action(env)
-    obs_dim = env.observation_spec["observation"].shape[-1]
-    goal_dim = env.observation_spec["desired_goal"].shape[-1]
-    action_dim = action_spec.shape[-1]
+def make_normalizers(cfg: DictConfig, env: TransformedEnv) -> tuple[RunningNormalizer, ...]:
+    """The obs and goal :class:`~torchrl_ebp.normalizers.RunningNormalizer` of ``env``."""
     norm = dict(
         eps=cfg.normalizer.eps,
         clip_range=cfg.normalizer.clip_range,
         clip_input=cfg.normalizer.clip_obs,
     )
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    goal_dim = env.observation_spec["desired_goal"].shape[-1]
+    return RunningNormalizer(obs_dim, **norm), RunningNormalizer(goal_dim, **norm)
+
+
+class ReadNormalizer(nn.Module):
+    """Applies a normaliser that another module (the actor) owns, without registering it.
+
+    TD3Loss and SACLoss keep one stacked copy of the critic's parameters *and buffers* per
+    critic; normaliser statistics copied that way would never see a later update. A critic
+    built with ``own_stats=False`` reads the live statistics through this instead.
+    """
+
+    def __init__(self, normalizer: RunningNormalizer):
+        super().__init__()
+        self.__dict__["normalizer"] = normalizer  # a plain attribute: not a submodule
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.normalizer(x)
+
+
+def normalize_modules(normalizers, *, own_stats: bool = True) -> list[TensorDictModule]:
+    """``observation -> observation_norm``, ``desired_goal -> desired_goal_norm``."""
     obs_normalizer, goal_normalizer = (
-        RunningNormalizer(obs_dim, **norm),
-        RunningNormalizer(goal_dim, **norm),
+        normalizers if own_stats else [ReadNormalizer(n) for n in normalizers]
     )
-    normalize = [
+    return [
         TensorDictModule(obs_normalizer, in_keys=["observation"], out_keys=["observation_norm"]),
         TensorDictModule(goal_normalizer, in_keys=["desired_goal"], out_keys=["desired_goal_norm"]),
     ]
-    actor = TensorDictSequential(
-        *normalize,
+
+
+def make_actor(cfg: DictConfig, env: TransformedEnv, normalizers, device) -> TensorDictSequential:
+    """``π(o, g) = max_u·tanh(MLP([ô, ĝ]))``: ``[B, O], [B, G] -> action [B, A]``."""
+    action_spec = env.action_spec_unbatched
+    in_features = sum(n.size for n in normalizers)
+    return TensorDictSequential(
+        *normalize_modules(normalizers),
         TensorDictModule(
-            make_mlp(obs_dim + goal_dim, action_dim, cfg),
+            make_mlp(in_features, action_spec.shape[-1], cfg),
             in_keys=["observation_norm", "desired_goal_norm"],
             out_keys=["action_param"],
         ),
         TanhModule(in_keys=["action_param"], out_keys=["action"], spec=action_spec),
         selected_out_keys=["action"],
     ).to(device)
-    critic = TensorDictSequential(
-        *normalize,
-        TensorDictModule(Rescale(max_u), in_keys=["action"], out_keys=["action_rescaled"]),
+
+
+def make_critic(
+    cfg: DictConfig, env: TransformedEnv, normalizers, device, *, own_stats: bool = True
+) -> TensorDictSequential:
+    """``Q(o, g, a) = MLP([ô, ĝ, a/max_u])``: ``-> state_action_value [B, 1]``.
+
+    ``own_stats=False`` (TD3, SAC): the normalisers are read, not registered
+    (:class:`ReadNormalizer`), so the critic's only state is its MLP.
+    """
+    in_features = sum(n.size for n in normalizers) + env.action_spec_unbatched.shape[-1]
+    return TensorDictSequential(
+        *normalize_modules(normalizers, own_stats=own_stats),
+        TensorDictModule(
+            Rescale(max_action(env)), in_keys=["action"], out_keys=["action_rescaled"]
+        ),
         ValueOperator(
-            make_mlp(obs_dim + goal_dim + action_dim, 1, cfg),
+            make_mlp(in_features, 1, cfg),
             in_keys=["observation_norm", "desired_goal_norm", "action_rescaled"],
             out_keys=["state_action_value"],
         ),
         selected_out_keys=["state_action_value"],
     ).to(device)
-    exploration_policy = TensorDictSequential(
+
+
+def make_exploration(cfg: DictConfig, env: TransformedEnv, actor, device) -> TensorDictSequential:
+    """``actor + N(0, (noise_eps·max_u)²)`` clipped to the action bounds, then with probability
+    ``random_eps`` a uniform random action (``EGreedyModule`` on a continuous spec)."""
+    action_spec = env.action_spec_unbatched
+    return TensorDictSequential(
         actor,
         AdditiveGaussianModule(
             action_spec.to(device),
             sigma_init=1.0,
             sigma_end=1.0,
-            std=cfg.exploration.noise_eps * max_u,
+            std=cfg.exploration.noise_eps * max_action(env),
             device=device,
         ),
         EGreedyModule(
@@ -131,7 +162,22 @@ def make_agent(cfg: DictConfig, env: TransformedEnv, device: torch.device):
             device=device,
         ),
     )
-    return actor, critic, exploration_policy, (obs_normalizer, goal_normalizer)
+
+
+def make_agent(cfg: DictConfig, env: TransformedEnv, device, *, own_stats: bool = True):
+    """Actor, critic and the exploration policy, all reading raw ``observation``/``desired_goal``
+    (:func:`make_actor`, :func:`make_critic`, :func:`make_exploration`).
+
+    ``ô``, ``ĝ`` are :class:`~torchrl_ebp.normalizers.RunningNormalizer` outputs; the two
+    normalisers are shared by actor and critic (and, through the loss, their targets).
+
+    Returns:
+        ``actor, critic, exploration_policy, (obs_normalizer, goal_normalizer)``.
+    """
+    normalizers = make_normalizers(cfg, env)
+    actor = make_actor(cfg, env, normalizers, device)
+    critic = make_critic(cfg, env, normalizers, device, own_stats=own_stats)
+    return actor, critic, make_exploration(cfg, env, actor, device), normalizers
 
 
 @torch.no_grad()
@@ -192,19 +238,43 @@ class ClippedTD0Estimator(TD0Estimator):
         return target.clamp(self.clip_min, self.clip_max)
 
 
-class HERDDPGLoss(DDPGLoss):
+class HERLossMixin:
+    """What every HER loss here shares: PER's importance weights ``w`` as ``mean(w·loss)`` (the
+    authors' PER code; TorchRL's weighted mean is ``Σ w·loss / Σ w``), and target networks that
+    read the online networks' buffers (the normaliser statistics), as the baselines' targets
+    share the online ``o_stats``/``g_stats``: ``SoftUpdate`` averages parameters only, so
+    unshared target buffers would keep their initial values for ever."""
+
+    def _share_target_buffers(self, *names: str) -> None:
+        for name in names:
+            online, target = getattr(self, f"{name}_params"), self._modules[f"target_{name}_params"]
+            for key, value in online.items(include_nested=True, leaves_only=True):
+                if not isinstance(value, nn.Parameter):
+                    target.set(key, value)
+
+    def _reduce_loss(self, loss, tensordict=None, *, mask=None, reduction=None, weights=None):
+        if weights is None:
+            return super()._reduce_loss(loss, tensordict, mask=mask, reduction=reduction)
+        return (loss * weights).mean()
+
+
+def clipped_td0(gamma: float, value_network) -> ClippedTD0Estimator:
+    """TD(0) with the baselines' clip of the target to ``[-1/(1-γ), 0]``."""
+    return ClippedTD0Estimator(
+        value_network=value_network, clip_min=-1.0 / (1.0 - gamma), clip_max=0.0, gamma=gamma
+    )
+
+
+class HERDDPGLoss(HERLossMixin, DDPGLoss):
     """``DDPGLoss`` with the three differences of the DDPG in the HER baselines.
 
     1. The critic target is clipped to ``[-1/(1-γ), 0]``: :meth:`make_value_estimator` installs
        a :class:`ClippedTD0Estimator` (still called as ``loss.make_value_estimator(gamma=γ)``).
     2. The actor loss is ``-mean Q(s, π(s)) + action_l2·mean((π(s)/max_u)²)``.
        ``DDPGLoss.loss_actor`` does not expose the action, so it is rewritten (same steps).
-    3. PER's importance weights ``w`` weight the critic loss only, as ``mean(w·δ²)`` like the
-       authors' PER code (TorchRL's weighted mean is ``Σ w·δ² / Σ w``); the actor loss ignores them.
-    4. The target networks read the online networks' buffers, i.e. the normaliser statistics,
-       as the baselines' target networks share the online ``o_stats``/``g_stats``.
-       ``SoftUpdate`` averages parameters only, so unshared target buffers would keep their
-       initial values for ever.
+    3. PER's importance weights ``w`` weight the critic loss only, as ``mean(w·δ²)``
+       (:class:`HERLossMixin`); the actor loss ignores them.
+    4. The target networks read the online networks' normaliser statistics (:class:`HERLossMixin`).
 
     Output keys: those of ``DDPGLoss`` plus ``action_penalty`` (the penalty before its
     factor; no ``loss_`` prefix: summing every ``loss_*`` key, TorchRL's idiom, counts it once).
@@ -215,32 +285,20 @@ class HERDDPGLoss(DDPGLoss):
     ):
         super().__init__(actor_network, value_network, delay_actor=True, delay_value=True, **kwargs)
         self.action_l2, self.max_action = action_l2, max_action
-        for name in ("actor_network", "value_network"):
-            online, target = getattr(self, f"{name}_params"), self._modules[f"target_{name}_params"]
-            for key, value in online.items(include_nested=True, leaves_only=True):
-                if not isinstance(value, nn.Parameter):
-                    target.set(key, value)
+        self._share_target_buffers("actor_network", "value_network")
 
     def make_value_estimator(self, value_type=None, **hyperparams):
         if value_type not in (None, ValueEstimators.TD0):
             raise NotImplementedError(
                 f"{type(self).__name__} clips TD(0) targets only; got {value_type}."
             )
-        gamma = hyperparams["gamma"]
-        estimator = ClippedTD0Estimator(
-            value_network=self.actor_critic,
-            clip_min=-1.0 / (1.0 - gamma),
-            clip_max=0.0,
-            **hyperparams,
-        )
-        super().make_value_estimator(estimator)
+        super().make_value_estimator(clipped_td0(hyperparams.pop("gamma"), self.actor_critic))
+        if hyperparams:
+            raise TypeError(
+                f"{type(self).__name__}.make_value_estimator: unexpected {hyperparams}."
+            )
         self._forward_value_estimator_keys()
         return self
-
-    def _reduce_loss(self, loss, tensordict=None, *, mask=None, reduction=None, weights=None):
-        if weights is None:
-            return super()._reduce_loss(loss, tensordict, mask=mask, reduction=reduction)
-        return (loss * weights).mean()
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         td = tensordict.select(

@@ -138,7 +138,7 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
 
 # Keys added to the config after runs were saved, with the value that means what those runs
 # did: a checkpoint without one is compared as if it had that value.
-ADDED_KEYS = {("collector", "batch_episodes"): False}
+ADDED_KEYS = {("collector", "batch_episodes"): False, ("algo", "name"): "ddpg"}
 
 
 def _with_added_keys(saved: dict) -> dict:

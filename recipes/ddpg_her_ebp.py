@@ -40,13 +40,7 @@ from utils import (  # first: the quiet start and the MuJoCo check, before torch
 )
 
 # isort: split
-from agent import (
-    make_agent,
-    make_loss,
-    make_optimizers,
-    max_action,
-    update_normalizers,
-)
+from agent import update_normalizers
 from checkpoints import (
     GracefulInterrupt,
     Progress,
@@ -54,6 +48,7 @@ from checkpoints import (
     prepare_run_dir,
     save_checkpoint,
 )
+from learners import make_learner
 from omegaconf import DictConfig, OmegaConf
 from ray_cluster import connect_ray, log_placement
 from run_logs import make_logger, rewind_logs
@@ -69,7 +64,7 @@ from workers import (
 from torchrl_ebp.analysis import energy_td_correlation
 
 
-def epoch_metrics(cfg, progress, rb, loss_module, test, reward_fn) -> dict[str, float]:
+def epoch_metrics(cfg, progress, rb, learner, test, reward_fn) -> dict[str, float]:
     """The logged scalars of the epoch that ``progress`` is closing: test success (and the
     share of test episodes that start solved), the epoch's training means, the buffer's
     trajectory energies, speeds and counters; every ``analysis.energy_td_every`` epochs the
@@ -82,17 +77,14 @@ def epoch_metrics(cfg, progress, rb, loss_module, test, reward_fn) -> dict[str, 
     metrics = {
         "test/success": test_success,
         "test/success_at_reset": at_reset,  # episodes that start solved
-        "train/success": means["train_success"],
-        "train/loss_actor": means["loss_actor"],
-        "train/loss_critic": means["loss_critic"],
-        "train/action_l2": means["action_l2"],
-        "train/q_mean": means["q_mean"],
+        "train/success": means.pop("train_success"),
+        "time/env_steps_per_s": steps_per_cycle / means.pop("collect_time"),
+        "time/updates_per_s": updates_per_cycle(cfg) / means.pop("update_time"),
+        **{f"train/{key}": value for key, value in means.items()},  # the update's metrics
         "buffer/energy_mean": energy.mean().item(),
         "buffer/energy_max": energy.max().item(),
         "buffer/zero_energy_fraction": (energy == 0).float().mean().item(),
         "buffer/transitions": len(rb),
-        "time/env_steps_per_s": steps_per_cycle / means["collect_time"],
-        "time/updates_per_s": updates_per_cycle(cfg) / means["update_time"],
         "progress/epoch": progress.epoch + 1,
         "progress/env_steps": progress.env_steps,
         "progress/updates": progress.updates,
@@ -103,7 +95,7 @@ def epoch_metrics(cfg, progress, rb, loss_module, test, reward_fn) -> dict[str, 
     if every and (progress.epoch + 1) % every == 0:  # the paper's Fig. 5, on request
         draw = torch.Generator().manual_seed(cfg.seed + progress.epoch)  # own RNG
         metrics["analysis/energy_td_r"] = energy_td_correlation(
-            rb, loss_module, max_trajectories=cfg.analysis.trajectories, generator=draw
+            rb, learner.abs_td_error, max_trajectories=cfg.analysis.trajectories, generator=draw
         )["pearson_r"]
     return metrics
 
@@ -121,14 +113,12 @@ def main(cfg: DictConfig) -> None:
     torch.set_num_threads(resolve_threads(cfg.threads))
     seed_everything(cfg.seed)
 
-    # ---- env (checked against its preset), agent, loss, optimisers, replay buffer
+    # ---- env (checked against its preset), networks, loss, optimisers (the algo's learner), buffer
     reward_fn = make_reward_fn(cfg.env)
     env = make_env(cfg.env)
     check_env(env, cfg.env, reward_fn)
-    actor, critic, exploration_policy, normalizers = make_agent(cfg, env, device)
-    loss_module, target_updater = make_loss(cfg, actor, critic, max_action(env))
+    actor, exploration_policy, normalizers, learner = make_learner(cfg, env, device)
     env.close()
-    optimizer = make_optimizers(cfg, actor, critic)  # actor and critic Adam, grouped
     rb = make_replay_buffer(cfg, reward_fn)
     add_energy = make_energy(cfg.env)  # E_traj of collected episodes (TrajectoryEnergy, batch)
 
@@ -152,7 +142,7 @@ def main(cfg: DictConfig) -> None:
     # ---- resume: learner, buffer, counters and RNG states (last, so nothing draws after them)
     progress = Progress(anneal_updates=anneal_updates(cfg))
     if checkpoint is not None:
-        progress = load_checkpoint(run_dir, checkpoint, loss_module, optimizer, rb)
+        progress = load_checkpoint(run_dir, checkpoint, learner.loss_module, learner.optimizer, rb)
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)  # this run's (resumed: epochs)
     interrupt.install()
     workers = cfg.collector.num_workers
@@ -186,27 +176,19 @@ def main(cfg: DictConfig) -> None:
                 progress.add_episodes(episodes)
                 t1 = time.perf_counter()
 
-                # 2. DDPG updates on relabeled batches
+                # 2. gradient updates on relabeled batches (the algo's rule: learners.py)
                 for _ in range(updates):
                     if cfg.sampler.name == "per":
                         rb.sampler.beta = per_beta(cfg, progress.updates, progress.anneal_updates)
                     batch = rb.sample()  # [batch_size], relabeled, on the buffer's device (CPU)
-                    loss = loss_module(batch.to(device))
-                    optimizer.zero_grad()
-                    (loss["loss_actor"] + loss["loss_value"]).backward()
-                    optimizer.step()
-                    if cfg.sampler.name == "per":  # DDPGLoss's td_error is delta^2; PER: |delta|
-                        rb.update_priority(batch["index"], loss["td_error"].sqrt().cpu())
+                    metrics, abs_td_error = learner.update(batch.to(device), progress.updates)
+                    if cfg.sampler.name == "per":  # new priorities |delta|
+                        rb.update_priority(batch["index"], abs_td_error.cpu())
                     progress.updates += 1
-                    progress.add(
-                        loss_actor=loss["loss_actor"],
-                        loss_critic=loss["loss_value"],
-                        action_l2=loss["action_penalty"],
-                        q_mean=loss["pred_value"].mean(),
-                    )
+                    progress.add(**metrics)
 
                 # 3. one polyak update of the targets
-                target_updater.step()
+                learner.target_updater.step()
                 t2 = time.perf_counter()
                 progress.add(collect_time=t1 - t0, update_time=t2 - t1)
                 progress.cycle += 1
@@ -224,7 +206,7 @@ def main(cfg: DictConfig) -> None:
                 role="test",
                 env_id=cfg.env.id,
             )
-            metrics = epoch_metrics(cfg, progress, rb, loss_module, test, reward_fn)
+            metrics = epoch_metrics(cfg, progress, rb, learner, test, reward_fn)
             metrics["time/wall"] = time.perf_counter() - start
             logger.log_metrics(metrics, step=progress.env_steps)
             log_placement(run_dir, progress.epoch + 1, collector, evaluator)  # Ray only
@@ -239,7 +221,9 @@ def main(cfg: DictConfig) -> None:
             pbar.set_postfix(summary)
             pbar.write(" ".join(f"{key}={value}" for key, value in summary.items()))
             progress.elapsed = time.perf_counter() - start
-            save_checkpoint(run_dir, cfg, progress, loss_module, optimizer, rb, logger)
+            save_checkpoint(
+                run_dir, cfg, progress, learner.loss_module, learner.optimizer, rb, logger
+            )
     except WorkerFailure as err:  # nothing of the failed cycle was stored: stop at the last one
         failure = err
     finally:
@@ -249,7 +233,7 @@ def main(cfg: DictConfig) -> None:
         sys.exit(f"{failure}.\nNo cycle had finished, so there is no checkpoint: start again.")
     if interrupt.requested or failure is not None:
         progress.elapsed = time.perf_counter() - start
-        save_checkpoint(run_dir, cfg, progress, loss_module, optimizer, rb, logger)
+        save_checkpoint(run_dir, cfg, progress, learner.loss_module, learner.optimizer, rb, logger)
         print(
             ("" if failure is None else f"{failure}.\n")
             + f"checkpoint saved at epoch {progress.epoch}, cycle {progress.cycle}: continue "

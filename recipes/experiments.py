@@ -4,6 +4,7 @@
     python recipes/experiments.py --env fetch_push fetch_pick_and_place hand_egg \
         --epochs fetch_push=30 fetch_pick_and_place=50 hand_egg=10   # epochs per env
     python recipes/experiments.py --export        # only copy the logs of every run to results/
+    python recipes/experiments.py --algo sac --arms uniform ebp --epochs 40  # runs/sac, results_sac
 
 Each job is ``ddpg_her_ebp.py env=<env> sampler=<arm> seed=<k> epochs=<n>`` with its checkpoints
 in ``runs/<env>/<arm>/seed<k>``, at most ``--parallel`` at once. Running this again resumes every
@@ -227,14 +228,28 @@ def main() -> None:
         default=["30"],
         help="epochs of every run (N), or per env (ENV=N ...)",
     )
+    parser.add_argument(
+        "--algo",
+        choices=["ddpg", "td3", "sac"],
+        default="ddpg",
+        help="the learner (the recipe's algo=); another than ddpg keeps its checkpoints in "
+        "runs/<algo>/ and its logs in results_<algo>/ unless --runs/--results are given",
+    )
     parser.add_argument("--parallel", type=int, default=2)
     parser.add_argument("--export", action="store_true", help="only export every run in --runs")
     parser.add_argument(
-        "--runs", type=Path, default=ROOT / "runs", help="checkpoints (not committed)"
+        "--runs", type=Path, default=None, help="checkpoints (not committed; default runs/)"
     )
-    parser.add_argument("--results", type=Path, default=ROOT / "results", help="committed logs")
+    parser.add_argument(
+        "--results", type=Path, default=None, help="committed logs (default results/)"
+    )
     parser.add_argument("overrides", nargs="*", help="extra recipe overrides, key=value")
     args = parser.parse_args()
+    if any(o.startswith("algo=") for o in args.overrides):
+        raise SystemExit("pass the learner as --algo NAME, not algo=NAME: it also picks the dirs.")
+    suffix = "" if args.algo == "ddpg" else args.algo
+    args.runs = args.runs or ROOT / "runs" / suffix
+    args.results = args.results or ROOT / (f"results_{suffix}" if suffix else "results")
     if args.export:
         from omegaconf import OmegaConf
 
@@ -246,7 +261,7 @@ def main() -> None:
             print(f"exported: {env}/{arm}/seed{seed}")
         return
     epochs = epochs_per_env(args.env, args.epochs)
-    overrides = list(args.overrides)
+    overrides = list(args.overrides) + ([f"algo={args.algo}"] if args.algo != "ddpg" else [])
     if not any(o.startswith("threads=") for o in overrides):  # the cores shared by the jobs
         overrides.append(f"threads={max(1, len(os.sched_getaffinity(0)) // args.parallel)}")
     jobs = [

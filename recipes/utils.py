@@ -273,13 +273,41 @@ _CONFIG_RANGES = {  # key: (predicate, what it expects)
 }
 
 
+_ALGO_RANGES = {  # the keys of each algo preset (config/algo/)
+    "ddpg": {},
+    "td3": {
+        "algo.policy_noise": _real_in(0, math.inf),
+        "algo.noise_clip": _real_in(0, math.inf),
+        "algo.policy_delay": _int_at_least(1),
+    },
+    "sac": {
+        "algo.alpha_init": _POSITIVE,
+        "algo.alpha_lr": _POSITIVE,
+        "optim.action_l2": (
+            lambda v: v == 0,
+            "0: SAC's actor loss has no action penalty (its entropy term regularises the actions)",
+        ),
+    },
+}
+
+
 def check_config(cfg: DictConfig) -> None:
-    """The schedule, HER, optimiser, exploration and normaliser keys, checked before any work:
-    a bad value raises ``ValueError`` naming the key and its allowed range."""
-    for key, (valid, expected) in _CONFIG_RANGES.items():
+    """The schedule, HER, optimiser, exploration, normaliser and algo keys, checked before any
+    work: a bad value raises ``ValueError`` naming the key and its allowed range."""
+    algo = OmegaConf.select(cfg, "algo.name")
+    if algo not in _ALGO_RANGES:
+        raise ValueError(f"algo.name={algo!r}: expected one of {presets('algo')}.")
+    for key, (valid, expected) in {**_CONFIG_RANGES, **_ALGO_RANGES[algo]}.items():
         value = OmegaConf.select(cfg, key)
         if not valid(value):
             raise ValueError(f"{key}={value!r}: expected {expected}.")
+    if algo == "sac" and not (
+        cfg.algo.target_entropy == "auto"
+        or _real_in(-math.inf, math.inf)[0](cfg.algo.target_entropy)
+    ):
+        raise ValueError(
+            f"algo.target_entropy={cfg.algo.target_entropy!r}: expected auto or a finite number."
+        )
     hidden = cfg.network.hidden
     if not (len(hidden) and all(_int_at_least(1)[0](width) for width in hidden)):
         raise ValueError(f"network.hidden={list(hidden)!r}: expected a list of ints >= 1.")

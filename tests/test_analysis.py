@@ -79,3 +79,29 @@ def test_energy_td_correlation_needs_a_hindsight_sampler_with_trajectories():
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
     with pytest.raises(ValueError, match="hindsight sampler"):
         energy_td_correlation(rb, ddpg_loss())
+
+
+def test_energy_td_correlation_takes_a_scoring_function_and_leaves_the_rng_alone():
+    """Any ``|δ|`` function scores (TD3's and SAC's losses draw noise while scoring): the
+    result is that function's per-trajectory mean, and the caller's RNG stream is untouched."""
+    frames = goal_frames([[7, 5, 9], [6, 8, 4]], energy=lambda i: 0.5 + i)
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(100), sampler=EnergyPrioritizedSampler(goal_reward)
+    )
+    rb.extend(frames)
+
+    def noisy_score(td):  # |δ| = 3 × the frame's step in its trajectory; draws noise it ignores
+        return 3.0 * td["step"].float() + 0 * torch.rand(td.numel())
+
+    torch.manual_seed(5)
+    expected_next = torch.rand(3)
+    torch.manual_seed(5)
+    out = energy_td_correlation(rb, noisy_score, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(torch.rand(3), expected_next)  # scoring drew from a forked RNG
+    energy = frames["next", "trajectory_energy"].reshape(-1).tolist()
+    lengths = dict(zip(energy, frames["length"].tolist(), strict=True))  # energy -> T
+    assert sorted(lengths.values()) == [4, 5, 6, 7, 8, 9]
+    for e, td in zip(out["energy"].tolist(), out["abs_td_error"].tolist(), strict=True):
+        assert td == pytest.approx(3.0 * (lengths[e] - 1) / 2)  # mean of 3·{0, …, n-1}
+    with pytest.raises(TypeError, match="td_error must be a DDPGLoss or a function"):
+        energy_td_correlation(rb, torch.nn.Linear(2, 2))

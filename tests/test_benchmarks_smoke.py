@@ -182,3 +182,24 @@ def test_quick_runs_never_write_over_the_committed_results():
         machine.output_dir(committed, True, "sampler_throughput")
     assert machine.output_dir(None, False, "sampler_throughput") == committed
     assert machine.output_dir(Path("/tmp/x"), True, "sampler_throughput") == Path("/tmp/x")
+
+
+def test_algo_speed_quick_writes_its_schema(tmp_path):
+    script = SCRIPT.parent / "algo_speed.py"
+    proc = subprocess.run(
+        [sys.executable, str(script), "--quick", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    report = json.loads((tmp_path / "algo_speed.json").read_text())
+    assert report["meta"]["quick"] is True and report["meta"]["versions"]["torchrl"]
+    results = report["results"]
+    assert set(results) == {"ddpg", "td3", "sac"}
+    assert results["ddpg"]["s_per_epoch_vs_ddpg"] == 1.0
+    for record in results.values():
+        assert record["s_per_epoch"] > 0 and record["updates_per_s"] > 0
+        assert len(record["rounds"]) == 1
+    assert report["targets"][0]["name"] == "sac_s_per_epoch_vs_ddpg"
+    assert report["targets"][0]["status"] in {"PASS", "MISS"}

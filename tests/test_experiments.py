@@ -154,3 +154,20 @@ def test_a_job_that_dies_before_its_config_is_marked_crashed(tmp_path):
     other = Job("fetch_push", "per", 1, 30, runs=tmp_path / "runs", results=tmp_path / "results")
     export(other, "ok")  # never started: nothing is written
     assert not other.result_dir.exists()
+
+
+def test_algo_is_passed_to_the_recipe_and_picks_default_dirs(tmp_path):
+    """``--algo sac`` runs the recipe with ``algo=sac`` (recorded in the summary and the run's
+    config); ``algo=`` as a plain override is refused, since the runner picks dirs by it."""
+    command = [sys.executable, "recipes/experiments.py", "--algo", "sac", "--env", "fetch_reach"]
+    command += ["--arms", "ebp", "--seeds", "1", "--epochs", "1", *TINY]
+    dirs = ["--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
+    out = subprocess.run([*command, *dirs], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    result = tmp_path / "results/fetch_reach/ebp/seed1"
+    assert json.loads((result / "summary.json").read_text())["commands"][0].count("algo=sac") == 1
+    assert "name: sac" in (result / "config.yaml").read_text()
+    refused = subprocess.run(
+        [*command, "algo=td3"], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert refused.returncode != 0 and "pass the learner as --algo NAME" in refused.stderr

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
-from tensordict import NestedKey
+from tensordict import NestedKey, TensorDictBase
+from torch import nn
 from torchrl.data import ReplayBuffer
 from torchrl.objectives import DDPGLoss
 
@@ -20,7 +23,7 @@ def pearson_r(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def energy_td_correlation(
     rb: ReplayBuffer,
-    loss_module: DDPGLoss,
+    td_error: DDPGLoss | Callable[[TensorDictBase], torch.Tensor],
     *,
     max_trajectories: int = 1000,
     chunk_size: int = 8192,
@@ -31,13 +34,17 @@ def energy_td_correlation(
 
     Up to ``max_trajectories`` complete, intact trajectories are drawn uniformly (without
     replacement) from the buffer's hindsight sampler; every step of them is scored with the
-    stored (not relabeled) goals by ``loss_module.loss_value``, whose ``td_error`` is the
-    squared TD error, so ``|δ| = sqrt(td_error)``. Energy is read from ``energy_key`` at each
-    trajectory's last step, so every arm (EBP, uniform HER, PER) can be analysed.
+    stored (not relabeled) goals by ``td_error``. Energy is read from ``energy_key`` at each
+    trajectory's last step, so every arm (EBP, uniform HER, PER) can be analysed. Random draws
+    of the scoring (TD3's target noise, SAC's actions) come from a forked RNG: the caller's
+    random streams are left as they were.
 
     Args:
         rb: a replay buffer whose sampler is one of :mod:`torchrl_ebp.sampler`'s.
-        loss_module: a ``DDPGLoss`` with its value estimator made.
+        td_error: a ``DDPGLoss`` with its value estimator made (``|δ|`` is the square root of
+            its ``loss_value``'s ``td_error``), or any function of a ``[n]`` TensorDict of stored
+            transitions (on the buffer's device) returning ``|δ|`` ``[n]``, e.g. one over a
+            ``TD3Loss`` or ``SACLoss``.
         max_trajectories: how many trajectories to score.
         chunk_size: rows per forward pass.
         energy_key: where the trajectory energy is stored.
@@ -65,13 +72,11 @@ def energy_td_correlation(
     owner = torch.repeat_interleave(torch.arange(rows.numel(), device=rows.device), lengths)
     last = index.record_slots[rows, lengths - 1]
     energy = rb.storage[last].get(energy_key).reshape(-1).double().cpu()
-    device = next(loss_module.parameters()).device
-    abs_td = torch.cat(
-        [
-            loss_module.loss_value(rb.storage[chunk].to(device))[1]["td_error"].sqrt().reshape(-1)
-            for chunk in slots.split(chunk_size)
-        ]
-    )
+    score = _abs_td_error(td_error)
+    with torch.random.fork_rng(devices=list(range(torch.cuda.device_count()))):
+        abs_td = torch.cat(
+            [score(rb.storage[chunk]).reshape(-1) for chunk in slots.split(chunk_size)]
+        )
     mean_abs_td = torch.zeros(rows.numel(), dtype=torch.float64, device=abs_td.device)
     mean_abs_td.index_add_(0, owner.to(abs_td.device), abs_td.double())
     mean_abs_td = (mean_abs_td / lengths.to(abs_td.device)).cpu()
@@ -81,3 +86,16 @@ def energy_td_correlation(
         "energy": energy,
         "abs_td_error": mean_abs_td,
     }
+
+
+def _abs_td_error(td_error) -> Callable[[TensorDictBase], torch.Tensor]:
+    if isinstance(td_error, DDPGLoss):
+        device = next(td_error.parameters()).device
+        return lambda td: td_error.loss_value(td.to(device))[1]["td_error"].sqrt()
+    if isinstance(td_error, nn.Module) or not callable(td_error):
+        raise TypeError(
+            "energy_td_correlation: td_error must be a DDPGLoss or a function of a TensorDict "
+            f"returning |delta| per row; got {type(td_error).__name__} (wrap other losses in a "
+            "function returning |delta| [n], as recipes/learners.Learner.abs_td_error does)."
+        )
+    return td_error

@@ -1,10 +1,11 @@
-# DDPG + HER (+ EBP / PER) on the gymnasium-robotics goal tasks (Zhao & Tresp, CoRL 2018).
+# DDPG (or TD3, SAC: algo=) + HER (+ EBP / PER) on the gymnasium-robotics goal tasks (Zhao & Tresp, CoRL 2018).
 # Every value here is the authors' setting (torchrl_ebp SPEC §4) unless its comment says otherwise.
 defaults:
   - env: fetch_reach
   - sampler: ebp
   - logger: csv
   - _self_
+  - algo: ddpg            # ddpg | td3 | sac; after _self_: a preset may set optim/exploration keys
   - override hydra/job_logging: stdout
 
 seed: 1

@@ -1,0 +1,110 @@
+"""Seconds per epoch of the recipe with ``algo=ddpg``, ``td3`` and ``sac``, and each one's ratio
+to DDPG: the recipe itself, run as users run it, round robin over the algos.
+
+Usage::
+
+    python benchmarks/algo_speed.py                      # FetchPush, 1 epoch of 50 cycles, 2 rounds
+    python benchmarks/algo_speed.py --quick --out /tmp/b # CI smoke size (FetchReach, 2 cycles)
+
+Each run is ``recipes/ddpg_her_ebp.py env=ENV algo=A epochs=1`` in a fresh temporary run_dir;
+its ``time/wall`` (collection, updates, test episodes, logging and the checkpoint) is the
+epoch's seconds, and ``time/env_steps_per_s`` and ``time/updates_per_s`` its parts. Medians over
+``--rounds``; the rounds alternate the algos so that a change of load hits them alike. Stop
+other work first: the load average is recorded. Details: docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from machine import machine_info, output_dir  # noqa: E402
+
+ALGOS = ("ddpg", "td3", "sac")
+TARGET_SAC_VS_DDPG = 1.5  # issue 18: SAC's s/epoch at most 1.5 × DDPG's
+
+
+def last(run_dir: Path, name: str) -> float:
+    rows = list(csv.reader((run_dir / "scalars" / f"{name}.csv").open()))
+    return float(rows[-1][1])
+
+
+def one_epoch(algo: str, overrides: list[str]) -> dict:
+    with tempfile.TemporaryDirectory(prefix=f"algo_speed_{algo}_") as tmp:
+        run_dir = Path(tmp) / "run"
+        command = [sys.executable, str(ROOT / "recipes" / "ddpg_her_ebp.py"), f"algo={algo}"]
+        command += ["epochs=1", *overrides, f"run_dir={run_dir}"]
+        out = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+        if out.returncode != 0:
+            raise SystemExit(f"{' '.join(command)} failed:\n{out.stderr[-3000:]}")
+        return {
+            "s_per_epoch": last(run_dir, "time/wall"),
+            "env_steps_per_s": last(run_dir, "time/env_steps_per_s"),
+            "updates_per_s": last(run_dir, "time/updates_per_s"),
+        }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", default="fetch_push")
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--threads", default="auto", help="the recipe's threads=")
+    parser.add_argument("--quick", action="store_true", help="FetchReach, 2 cycles, 1 round")
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args()
+    overrides = [f"env={args.env}", f"threads={args.threads}", "seed=1"]
+    if args.quick:
+        args.rounds = 1
+        overrides = ["env=fetch_reach", "cycles=2", "batches=5", "eval_episodes=2"]
+        overrides += ["buffer_size=5000", f"threads={args.threads}"]
+    out_dir = output_dir(args.out, args.quick, "algo_speed")
+    load_before = list(os.getloadavg())
+    runs = {algo: [] for algo in ALGOS}
+    for round_ in range(args.rounds):
+        for algo in ALGOS if round_ % 2 == 0 else reversed(ALGOS):
+            runs[algo].append(one_epoch(algo, overrides))
+            print(f"round {round_ + 1} {algo}: {runs[algo][-1]}", flush=True)
+    results = {}
+    for algo, records in runs.items():
+        results[algo] = {key: statistics.median(r[key] for r in records) for key in records[0]} | {
+            "rounds": records
+        }
+    ddpg = results["ddpg"]["s_per_epoch"]
+    for algo in ALGOS:
+        results[algo]["s_per_epoch_vs_ddpg"] = results[algo]["s_per_epoch"] / ddpg
+    ratio = results["sac"]["s_per_epoch_vs_ddpg"]
+    report = {
+        "meta": machine_info()
+        | {"quick": args.quick, "overrides": overrides, "load_avg_before": load_before},
+        "results": results,
+        "targets": [
+            {
+                "name": "sac_s_per_epoch_vs_ddpg",
+                "target": f"<= {TARGET_SAC_VS_DDPG}",
+                "value": ratio,
+                "status": "PASS" if ratio <= TARGET_SAC_VS_DDPG else "MISS",
+            }
+        ],
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "algo_speed.json").write_text(json.dumps(report, indent=2) + "\n")
+    for algo in ALGOS:
+        r = results[algo]
+        print(
+            f"{algo}: {r['s_per_epoch']:.1f} s/epoch ({r['s_per_epoch_vs_ddpg']:.2f}x ddpg), "
+            f"{r['env_steps_per_s']:.0f} env steps/s, {r['updates_per_s']:.0f} updates/s"
+        )
+    print(f"wrote {out_dir / 'algo_speed.json'}")
+
+
+if __name__ == "__main__":
+    main()

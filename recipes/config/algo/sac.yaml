@@ -1,0 +1,15 @@
+# @package _global_
+# SAC (Haarnoja et al. 2018, v2: twin critics, automatic temperature) with the HER normalisers
+# and schedule (recipes/agent_sac.py). It explores by sampling its own tanh-Gaussian policy.
+algo:
+  name: sac
+  alpha_init: 1.0         # initial temperature alpha
+  alpha_lr: 1.0e-3        # Adam on log(alpha)
+  target_entropy: auto    # auto: -action_dim; or a number
+
+optim:
+  action_l2: 0.0          # SAC has no action penalty (its entropy term regularises the actions)
+
+exploration:              # added on top of the policy's samples; 0: SAC's own exploration only
+  noise_eps: 0.0
+  random_eps: 0.0

@@ -1,0 +1,119 @@
+"""The learner of ``ddpg_her_ebp.py`` for each ``algo``: DDPG (``agent.py``), TD3
+(``agent_td3.py``) or SAC (``agent_sac.py``), and the update rule each applies to a relabeled
+batch. Every rule returns the same things: the logged means and ``|δ|`` per row (PER's new
+priorities)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from agent import make_agent, make_loss, make_optimizers, max_action
+from agent_sac import make_sac
+from agent_td3 import make_td3
+from omegaconf import DictConfig
+from tensordict import TensorDictBase
+from torchrl.envs import TransformedEnv
+from torchrl.objectives import LossModule, SoftUpdate
+
+
+@dataclasses.dataclass
+class Learner:
+    """What the loop needs of an algorithm: the loss (its parameters, buffers and targets are
+    what a checkpoint saves), the grouped optimiser, the target updater and the update rule."""
+
+    algo: str
+    loss_module: LossModule
+    optimizer: torch.optim.Optimizer
+    target_updater: SoftUpdate
+    policy_delay: int = 1  # TD3: the actor is updated on every policy_delay-th update
+
+    def update(self, batch: TensorDictBase, step: int) -> tuple[dict, torch.Tensor]:
+        """One gradient step on ``batch`` ``[B]``, the ``step``-th of the run.
+
+        Returns ``(metrics, abs_td_error [B])``; metrics are tensors (no host sync).
+        """
+        return UPDATES[self.algo](self, batch, step)
+
+    @torch.no_grad()
+    def abs_td_error(self, batch: TensorDictBase) -> torch.Tensor:
+        """``|δ|`` per row of ``batch`` (the max over the critics), for the energy-TD analysis."""
+        batch = batch.to(next(self.loss_module.parameters()).device)
+        if self.algo == "ddpg":
+            return self.loss_module.loss_value(batch)[1]["td_error"].sqrt().reshape(-1)
+        if self.algo == "td3":
+            return self.loss_module.value_loss(batch)[1]["td_error"].max(0).values.sqrt()
+        return self.loss_module.qvalue_v2_loss(batch)[1]["td_error"]
+
+
+def ddpg_update(learner: Learner, batch, step):
+    loss = learner.loss_module(batch)
+    learner.optimizer.zero_grad()
+    (loss["loss_actor"] + loss["loss_value"]).backward()
+    learner.optimizer.step()
+    metrics = dict(
+        loss_actor=loss["loss_actor"],
+        loss_critic=loss["loss_value"],
+        action_l2=loss["action_penalty"],
+        q_mean=loss["pred_value"].mean(),
+    )
+    return metrics, loss["td_error"].sqrt()  # DDPGLoss's td_error is δ²
+
+
+def td3_update(learner: Learner, batch, step):
+    loss_critic, critic_out = learner.loss_module.value_loss(batch)  # twin critics, clipped
+    metrics = dict(loss_critic=loss_critic.detach(), q_mean=critic_out["pred_value"].mean())
+    total = loss_critic
+    if step % learner.policy_delay == 0:  # delayed actor update
+        loss_actor, actor_out = learner.loss_module.actor_loss(batch)
+        total = total + loss_actor
+        metrics.update(loss_actor=loss_actor.detach(), action_l2=actor_out["action_penalty"])
+    learner.optimizer.zero_grad()  # the actor's grads stay None between its updates: Adam skips it
+    total.backward()
+    learner.optimizer.step()
+    return metrics, critic_out["td_error"].detach().max(0).values.sqrt()  # δ² per critic
+
+
+def sac_update(learner: Learner, batch, step):
+    loss = learner.loss_module(batch)  # writes |δ| (max over the critics) to batch["td_error"]
+    learner.optimizer.zero_grad()
+    (loss["loss_actor"] + loss["loss_qvalue"] + loss["loss_alpha"]).backward()
+    learner.optimizer.step()
+    metrics = dict(
+        loss_actor=loss["loss_actor"].detach(),
+        loss_critic=loss["loss_qvalue"].detach(),
+        alpha=loss["alpha"],
+        entropy=loss["entropy"],
+    )
+    return metrics, batch["td_error"]
+
+
+UPDATES = {"ddpg": ddpg_update, "td3": td3_update, "sac": sac_update}
+
+
+def make_learner(cfg: DictConfig, env: TransformedEnv, device):
+    """The ``cfg.algo.name`` learner, its networks and the normalisers they share.
+
+    Returns:
+        ``actor`` (deterministic: test episodes), ``exploration_policy`` (training episodes),
+        ``normalizers`` (obs, goal), ``learner``.
+    """
+    name = cfg.algo.name
+    if name == "ddpg":
+        actor, critic, exploration_policy, normalizers = make_agent(cfg, env, device)
+        loss, target_updater = make_loss(cfg, actor, critic, max_action(env))
+        optimizer = make_optimizers(cfg, actor, critic)  # actor and critic Adam, grouped
+    elif name in ("td3", "sac"):
+        make = make_td3 if name == "td3" else make_sac
+        actor, exploration_policy, normalizers, loss, target_updater, optimizer = make(
+            cfg, env, device
+        )
+    else:
+        raise ValueError(f"algo.name={name!r}: expected one of {sorted(UPDATES)}.")
+    delay = cfg.algo.policy_delay if name == "td3" else 1
+    return (
+        actor,
+        exploration_policy,
+        normalizers,
+        Learner(name, loss, optimizer, target_updater, delay),
+    )

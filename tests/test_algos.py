@@ -1,0 +1,289 @@
+"""algo=td3 and algo=sac (recipes/agent_td3.py, agent_sac.py, learners.py): they learn FetchReach,
+resume exactly, and their losses keep the HER baselines' tricks, checked against values worked
+out here from the networks' own layers."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import pytest
+import torch
+from test_recipe import ROOT, TINY, checkpoint, compose, run, scalar
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+sys.path.insert(0, str(ROOT / "recipes"))
+import learners  # noqa: E402  (recipes/learners.py)
+import utils  # noqa: E402
+
+CPU = torch.device("cpu")
+
+
+def build(*overrides: str):
+    cfg = compose("env=fetch_reach", *overrides)
+    env = utils.env_maker(cfg.env)()
+    actor, policy, normalizers, learner = learners.make_learner(cfg, env, CPU)
+    with torch.no_grad():  # as the buffer stores them: no graph
+        batch = env.rollout(50, policy, break_when_any_done=False)
+    env.close()
+    return cfg, actor, normalizers, learner, batch
+
+
+def layers(module) -> list[torch.nn.Linear]:
+    return [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
+
+
+def mlp(linears, x: torch.Tensor) -> torch.Tensor:
+    """The recipe's MLP by hand: ReLU between the linear layers."""
+    for i, layer in enumerate(linears):
+        x = x @ layer.weight.T + layer.bias
+        if i < len(linears) - 1:
+            x = x.relu()
+    return x
+
+
+def normalised(x, mean, std):
+    return ((x.clamp(-200, 200) - mean) / std).clamp(-5, 5)
+
+
+def by_hand_stats(x: torch.Tensor):
+    """The baselines' normaliser after one update with ``x`` (its count starts at 1)."""
+    x = x.double().clamp(-200, 200)
+    count = 1 + x.shape[0]
+    mean = x.sum(0) / count
+    std = (x.square().sum(0) / count - mean.square()).clamp_min(0.01**2).sqrt()
+    return mean.float(), std.float()
+
+
+# ---- end to end ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_fetch_reach_learns(tmp_path, algo):
+    """FetchReach-v4, EBP, one worker: test success >= 0.9 within 4 epochs of 10 cycles, the
+    bar the DDPG test sets."""
+    run_dir = tmp_path / algo
+    out = run(
+        "env=fetch_reach",
+        f"algo={algo}",
+        "sampler=ebp",
+        "seed=1",
+        "epochs=4",
+        "cycles=10",
+        "buffer_size=20000",
+        f"run_dir={run_dir}",
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    success = scalar(run_dir, "test/success")
+    assert [step for step, _ in success] == [1000, 2000, 3000, 4000]
+    assert max(value for _, value in success) >= 0.9, success
+    logged = {p.stem for p in (run_dir / "scalars" / "train").glob("*.csv")}
+    extra = {"td3": {"action_l2", "q_mean"}, "sac": {"alpha", "entropy"}}[algo]
+    assert logged == {"success", "loss_actor", "loss_critic"} | extra
+
+
+@pytest.mark.parametrize("algo, sampler", [("td3", "per"), ("sac", "ebp")])
+def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, algo, sampler):
+    """A run stopped after epoch 1 and resumed logs exactly what an unstopped run logs (TD3's
+    delay counter and noise, SAC's temperature and its Adam state are in the checkpoint)."""
+    args = ["env=fetch_reach", f"algo={algo}", f"sampler={sampler}", *TINY]
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert run(*args, "epochs=2", f"run_dir={whole}").returncode == 0
+    assert run(*args, "epochs=1", f"run_dir={part}").returncode == 0
+    resumed = run(*args, "epochs=2", f"resume={part}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    names = ["test/success", "train/loss_actor", "train/loss_critic", "buffer/energy_mean"]
+    names += ["train/alpha", "train/entropy"] if algo == "sac" else ["train/q_mean"]
+    for name in names:
+        assert scalar(part, name) == scalar(whole, name), name
+    assert checkpoint(part)["progress"]["updates"] == 2 * 3 * 5
+    assert checkpoint(part)["config"]["algo"]["name"] == algo
+
+
+def test_algo_presets_and_their_bad_values():
+    sac = compose("env=fetch_reach", "algo=sac")
+    assert (sac.optim.action_l2, sac.exploration.noise_eps, sac.exploration.random_eps) == (0, 0, 0)
+    assert compose("env=fetch_reach", "algo=td3").optim.action_l2 == 1.0  # as DDPG
+    assert compose("env=fetch_reach").algo.name == "ddpg"
+    for overrides, message in [
+        (["algo=sac", "optim.action_l2=1.0"], "optim.action_l2=1.0: expected 0: SAC's actor"),
+        (["algo=td3", "algo.policy_delay=0"], "algo.policy_delay=0: expected an int >= 1"),
+        (["algo=sac", "algo.alpha_init=0"], "algo.alpha_init=0: expected a finite number > 0"),
+        (["algo=sac", "algo.target_entropy=high"], "algo.target_entropy='high': expected auto"),
+        (["algo=ddpg", "algo.name=ppo"], "algo.name='ppo': expected one of"),
+    ]:
+        with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+            utils.check_config(compose("env=fetch_reach", *overrides))
+
+
+# ---- TD3 ----------------------------------------------------------------------------------
+
+
+def test_td3_target_is_the_clipped_min_of_the_twin_targets_with_clipped_noise():
+    cfg, actor, normalizers, learner, batch = build("algo=td3")
+    loss = learner.loss_module
+    assert (loss.policy_noise, loss.noise_clip) == (0.2, 0.5)  # times max_u = 1
+    batch["next", "reward"] = torch.full_like(batch["next", "reward"], 10.0)
+    _, out = loss.value_loss(batch.clone())
+    assert out["target_value"].max() == 0  # clipped to [-1/(1-γ), 0]
+    batch["next", "reward"] = torch.full_like(batch["next", "reward"], -1e4)
+    _, out = loss.value_loss(batch.clone())
+    assert out["target_value"].min() == pytest.approx(-1 / (1 - cfg.env.gamma)) == -50
+
+    # by hand: r + γ·min_k Q'_k(s', clip(π'(s') + clip(ε, ±0.5), ±1)), with ε the loss's draw
+    batch["next", "reward"] = -torch.rand_like(batch["next", "reward"]) * 0.1
+    torch.manual_seed(3)
+    _, out = loss.value_loss(batch.clone())
+    torch.manual_seed(3)
+    noise = (torch.randn_like(batch["action"]) * 0.2).clamp(-0.5, 0.5)
+    obs = normalised(batch["next", "observation"], normalizers[0].mean, normalizers[0].std)
+    goal = normalised(batch["next", "desired_goal"], normalizers[1].mean, normalizers[1].std)
+    target_actor = loss.target_actor_network_params
+    with target_actor.to_module(actor):
+        next_action = actor(batch["next"].clone())["action"]
+    next_action = (next_action + noise).clamp(-1, 1)
+    qs = []
+    for k in range(2):
+        with loss.target_qvalue_network_params[k].to_module(loss.qvalue_network):
+            linears = layers(loss.qvalue_network)
+            qs.append(mlp(linears, torch.cat([obs, goal, next_action], -1)))
+    expected = (batch["next", "reward"] + cfg.env.gamma * torch.minimum(*qs)).clamp(-50, 0)
+    torch.testing.assert_close(out["target_value"], expected.squeeze(-1))
+
+
+def test_td3_actor_loss_reads_the_first_critic_and_adds_the_action_penalty():
+    _, actor, _, learner, batch = build("algo=td3", "optim.action_l2=0.5")
+    loss = learner.loss_module
+    out, meta = loss.actor_loss(batch.clone())
+    with torch.no_grad():
+        td = actor(batch.select("observation", "desired_goal").clone())
+        with loss.qvalue_network_params[0].to_module(loss.qvalue_network):
+            q1 = loss.qvalue_network(td)["state_action_value"]
+        expected = -q1.mean() + 0.5 * (td["action"] ** 2).mean()
+    torch.testing.assert_close(out.detach(), expected)
+    torch.testing.assert_close(meta["action_penalty"], (td["action"] ** 2).mean())
+
+
+def test_td3_updates_the_actor_every_policy_delay_updates_and_the_critics_every_update():
+    cfg, actor, _, learner, batch = build("algo=td3", "algo.policy_delay=3")
+    loss = learner.loss_module
+    actor_weight = loss.actor_network_params.flatten_keys()["module.2.module.0.weight"]
+    critic_weight = loss.qvalue_network_params.flatten_keys()["module.3.module.0.weight"]
+    moved = []
+    for step in range(7):
+        a, c = actor_weight.clone(), critic_weight.clone()
+        metrics, abs_td = learner.update(batch.clone(), step)
+        moved.append((not torch.equal(a, actor_weight), not torch.equal(c, critic_weight)))
+        assert ("loss_actor" in metrics) == (step % 3 == 0)
+        assert abs_td.shape == (50,) and (abs_td >= 0).all()
+    assert moved == [(True, True), (False, True), (False, True)] * 2 + [(True, True)]
+    assert critic_weight.shape[0] == 2  # twin critics, stacked
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_critics_and_targets_read_the_live_normaliser_statistics(algo):
+    """The loss stacks a copy of the critics per critic; a normaliser update after the loss was
+    built must still reach every copy, online and target (checked by hand)."""
+    _, _, normalizers, learner, batch = build(f"algo={algo}")
+    loss = learner.loss_module
+    obs_normalizer, goal_normalizer = normalizers
+    data = batch["observation"] * 3 + 1
+    goals = batch["desired_goal"] - 2
+    obs_normalizer.update(data)
+    goal_normalizer.update(goals)
+    obs_mean, obs_std = by_hand_stats(data)
+    goal_mean, goal_std = by_hand_stats(goals)
+    x = torch.cat(
+        [
+            normalised(batch["observation"], obs_mean, obs_std),
+            normalised(batch["desired_goal"], goal_mean, goal_std),
+            batch["action"],  # max_u = 1
+        ],
+        -1,
+    )
+    for params in (loss.qvalue_network_params, loss.target_qvalue_network_params):
+        for k in range(2):
+            with params[k].to_module(loss.qvalue_network):
+                expected = mlp(layers(loss.qvalue_network), x)
+                got = loss.qvalue_network(batch.clone())["state_action_value"]
+            torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    assert not [
+        k for k, v in loss.qvalue_network_params.items(True, True) if v.ndim and "mean" in str(k)
+    ]
+
+
+# ---- SAC ----------------------------------------------------------------------------------
+
+
+def test_sac_actor_is_a_tanh_gaussian_and_tests_with_its_mean():
+    _, actor, normalizers, learner, batch = build("algo=sac")
+    loss = learner.loss_module
+    assert loss.target_entropy == -4  # auto: -action_dim
+    assert loss.log_alpha.exp().item() == pytest.approx(1.0)
+    td = batch.select("observation", "desired_goal").clone()
+    obs, goal = (
+        n(td[k]) for n, k in zip(normalizers, ["observation", "desired_goal"], strict=True)
+    )
+    with torch.no_grad():
+        out = mlp(layers(actor), torch.cat([obs, goal], -1))
+        loc, scale_param = out.chunk(2, -1)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = actor(td.clone())["action"]
+        torch.testing.assert_close(action, torch.tanh(loc))
+        with set_exploration_type(ExplorationType.RANDOM):
+            draws = torch.stack([actor(td.clone())["action"] for _ in range(400)])
+    assert draws.abs().max() < 1 and not torch.equal(draws[0], draws[1])
+    # u = atanh(a) ~ N(loc, scale²), scale = softplus(x + b) + 0.01 with softplus(b) = 0.99
+    u = torch.atanh(draws.clamp(-1 + 1e-6, 1 - 1e-6))
+    scale = torch.nn.functional.softplus(scale_param + math.log(math.exp(0.99) - 1)) + 0.01
+    z = ((u - loc) / scale).flatten()
+    assert abs(z.mean().item()) < 0.05 and abs(z.std().item() - 1) < 0.05
+
+
+def test_sac_importance_weights_weight_the_critic_loss_only():
+    *_, learner, batch = build("algo=sac", "sampler=per")
+    loss = learner.loss_module
+    torch.manual_seed(0)
+    plain = loss(batch.clone())
+    weighted = batch.clone()
+    weighted["priority_weight"] = torch.full((batch.numel(),), 0.25)
+    torch.manual_seed(0)
+    out = loss(weighted)
+    torch.testing.assert_close(out["loss_qvalue"], 0.25 * plain["loss_qvalue"])
+    torch.testing.assert_close(out["loss_actor"], plain["loss_actor"])
+    torch.testing.assert_close(out["loss_alpha"], plain["loss_alpha"])
+
+
+def test_sac_update_returns_the_losses_priorities_and_moves_the_temperature():
+    *_, learner, batch = build("algo=sac")
+    loss = learner.loss_module
+    torch.manual_seed(1)
+    expected_td = learner.abs_td_error(batch.clone())  # |δ| before the step, same draws
+    torch.manual_seed(1)
+    log_alpha = loss.log_alpha.detach().clone()
+    metrics, abs_td = learner.update(batch.clone(), 0)
+    torch.testing.assert_close(abs_td, expected_td)
+    assert set(metrics) == {"loss_actor", "loss_critic", "alpha", "entropy"}
+    # one Adam step of lr 1e-3 moves log α by ≈ 1e-3, down where the entropy is above target
+    step = (loss.log_alpha.detach() - log_alpha).item()
+    assert abs(step) == pytest.approx(1e-3, rel=1e-2)
+    assert (step < 0) == (metrics["entropy"].item() > loss.target_entropy.item())
+
+
+def test_energy_td_correlation_of_each_algo_is_its_learners_abs_td_error():
+    from torchrl_ebp.analysis import energy_td_correlation
+
+    for algo in ("ddpg", "td3", "sac"):
+        cfg, _, _, learner, batch = build(f"algo={algo}")
+        rb = utils.make_replay_buffer(cfg, utils.make_reward_fn(cfg.env))
+        batch["collector", "traj_ids"] = torch.arange(50) // 25
+        batch["next", "done"][[24, 49]] = True
+        rb.extend(utils.make_energy(cfg.env)(batch))
+        state = torch.get_rng_state()
+        out = energy_td_correlation(rb, learner.abs_td_error, generator=torch.Generator())
+        assert torch.equal(torch.get_rng_state(), state), algo  # scoring drew from a fork
+        assert out["trajectories"] == 2, algo
+        if algo == "ddpg":  # deterministic scoring: the per-trajectory means of |δ|
+            abs_td = learner.abs_td_error(batch.clone())
+            expected = sorted([abs_td[:25].mean().item(), abs_td[25:].mean().item()])
+            assert sorted(out["abs_td_error"].tolist()) == pytest.approx(expected, rel=1e-5)
