@@ -1,6 +1,6 @@
-"""algo=td3 and algo=sac (recipes/agent_td3.py, agent_sac.py, learners.py): they learn FetchReach,
-resume exactly, and their losses keep the HER baselines' tricks, checked against values worked
-out here from the networks' own layers."""
+"""algo=td3 and algo=sac (recipes/agent_td3.py, agent_sac.py, learners.py): they learn
+FetchReach, and their losses keep the HER baselines' tricks, checked against values worked out
+here from the networks' own layers (their exact resume is tested in test_recipe.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import sys
 
 import pytest
 import torch
-from test_recipe import ROOT, TINY, checkpoint, compose, run, scalar
+from test_recipe import ROOT, compose, run, scalar
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 sys.path.insert(0, str(ROOT / "recipes"))
@@ -80,24 +80,6 @@ def test_fetch_reach_learns(tmp_path, algo):
     logged = {p.stem for p in (run_dir / "scalars" / "train").glob("*.csv")}
     extra = {"td3": {"action_l2", "q_mean"}, "sac": {"alpha", "entropy"}}[algo]
     assert logged == {"success", "loss_actor", "loss_critic"} | extra
-
-
-@pytest.mark.parametrize("algo, sampler", [("td3", "per"), ("sac", "ebp")])
-def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, algo, sampler):
-    """A run stopped after epoch 1 and resumed logs exactly what an unstopped run logs (TD3's
-    delay counter and noise, SAC's temperature and its Adam state are in the checkpoint)."""
-    args = ["env=fetch_reach", f"algo={algo}", f"sampler={sampler}", *TINY]
-    whole, part = tmp_path / "whole", tmp_path / "part"
-    assert run(*args, "epochs=2", f"run_dir={whole}").returncode == 0
-    assert run(*args, "epochs=1", f"run_dir={part}").returncode == 0
-    resumed = run(*args, "epochs=2", f"resume={part}")
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    names = ["test/success", "train/loss_actor", "train/loss_critic", "buffer/energy_mean"]
-    names += ["train/alpha", "train/entropy"] if algo == "sac" else ["train/q_mean"]
-    for name in names:
-        assert scalar(part, name) == scalar(whole, name), name
-    assert checkpoint(part)["progress"]["updates"] == 2 * 3 * 5
-    assert checkpoint(part)["config"]["algo"]["name"] == algo
 
 
 def test_algo_presets_and_their_bad_values():
@@ -219,7 +201,7 @@ def test_sac_actor_is_a_tanh_gaussian_and_tests_with_its_mean():
     _, actor, normalizers, learner, batch = build("algo=sac")
     loss = learner.loss_module
     assert loss.target_entropy == -4  # auto: -action_dim
-    assert loss.log_alpha.exp().item() == pytest.approx(1.0)
+    assert loss.log_alpha.exp().item() == pytest.approx(0.1)
     td = batch.select("observation", "desired_goal").clone()
     obs, goal = (
         n(td[k]) for n, k in zip(normalizers, ["observation", "desired_goal"], strict=True)

@@ -160,9 +160,9 @@ def test_algo_is_passed_to_the_recipe_and_picks_default_dirs(tmp_path):
     """``--algo sac`` runs the recipe with ``algo=sac`` (recorded in the summary and the run's
     config); ``algo=`` as a plain override is refused, since the runner picks dirs by it."""
     command = [sys.executable, "recipes/experiments.py", "--algo", "sac", "--env", "fetch_reach"]
-    command += ["--arms", "ebp", "--seeds", "1", "--epochs", "1", *TINY]
-    dirs = ["--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
-    out = subprocess.run([*command, *dirs], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    command += ["--arms", "ebp", "--seeds", "1", "--epochs", "1"]
+    command += ["--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results"), *TINY]
+    out = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
     result = tmp_path / "results/fetch_reach/ebp/seed1"
     assert json.loads((result / "summary.json").read_text())["commands"][0].count("algo=sac") == 1

@@ -99,13 +99,17 @@ def test_fetch_reach_learns_with_ebp(tmp_path):
     assert plot.returncode == 0 and (tmp_path / "c.png").stat().st_size > 0, plot.stderr
 
 
-@pytest.mark.parametrize("sampler, workers", [("ebp", 1), ("per", 2)])
-def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler, workers):
+@pytest.mark.parametrize(
+    "sampler, workers, algo",
+    [("ebp", 1, "ddpg"), ("per", 2, "ddpg"), ("per", 1, "td3"), ("ebp", 1, "sac")],
+)
+def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler, workers, algo):
     """Ctrl-C mid-epoch checkpoints at the end of the cycle; resume=PATH then continues so
     exactly that every logged value equals the one of a run that was never stopped (the same
     episodes, updates and RNG draws: no transition lost or repeated), with one env or two
-    worker processes."""
+    worker processes, and for each algo (TD3's delay counter and noise, SAC's temperature)."""
     args = ["env=fetch_reach", f"sampler={sampler}", f"collector.num_workers={workers}", "epochs=2"]
+    args += [f"algo={algo}"]
     args += TINY
     whole = tmp_path / "whole"
     assert run(*args, f"run_dir={whole}").returncode == 0
@@ -134,16 +138,15 @@ def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler,
 
     resumed = run(*args, f"resume={stopped}")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    for name in (
-        "test/success",
-        "train/loss_critic",
-        "train/loss_actor",
-        "train/q_mean",
-        "buffer/energy_mean",
-        "buffer/transitions",
-        "progress/env_steps",
-        "progress/updates",
-    ):
+    logged = sorted(
+        str(path.relative_to(whole / "scalars").with_suffix(""))
+        for path in (whole / "scalars").rglob("*.csv")
+        if path.parent.name != "time"  # wall-clock speeds differ
+    )
+    assert {"test/success", "train/loss_critic", "train/loss_actor", "buffer/energy_mean"} <= set(
+        logged
+    )
+    for name in logged:
         assert scalar(stopped, name) == scalar(whole, name), name
     assert scalar(stopped, "progress/env_steps")[-1][0] == 6 * steps_per_cycle
 

@@ -3,7 +3,7 @@
 # and schedule (recipes/agent_sac.py). It explores by sampling its own tanh-Gaussian policy.
 algo:
   name: sac
-  alpha_init: 1.0         # initial temperature alpha
+  alpha_init: 0.1         # initial temperature alpha (1.0 learned FetchReach slower: docs/recipe.md)
   alpha_lr: 1.0e-3        # Adam on log(alpha)
   target_entropy: auto    # auto: -action_dim; or a number
 
