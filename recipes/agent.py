@@ -257,6 +257,21 @@ class HERLossMixin:
             return super()._reduce_loss(loss, tensordict, mask=mask, reduction=reduction)
         return (loss * weights).mean()
 
+    def _make_clipped_td0(self, value_type, hyperparams: dict, value_network):
+        """``make_value_estimator``'s body for the clipped TD(0) target of the baselines."""
+        if value_type not in (None, ValueEstimators.TD0):
+            raise NotImplementedError(
+                f"{type(self).__name__} clips TD(0) targets only; got {value_type}."
+            )
+        hyperparams = dict(hyperparams)
+        super().make_value_estimator(clipped_td0(hyperparams.pop("gamma"), value_network))
+        if hyperparams:
+            raise TypeError(
+                f"{type(self).__name__}.make_value_estimator: unexpected {hyperparams}."
+            )
+        self._forward_value_estimator_keys()
+        return self
+
 
 def clipped_td0(gamma: float, value_network) -> ClippedTD0Estimator:
     """TD(0) with the baselines' clip of the target to ``[-1/(1-γ), 0]``."""
@@ -288,17 +303,7 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
         self._share_target_buffers("actor_network", "value_network")
 
     def make_value_estimator(self, value_type=None, **hyperparams):
-        if value_type not in (None, ValueEstimators.TD0):
-            raise NotImplementedError(
-                f"{type(self).__name__} clips TD(0) targets only; got {value_type}."
-            )
-        super().make_value_estimator(clipped_td0(hyperparams.pop("gamma"), self.actor_critic))
-        if hyperparams:
-            raise TypeError(
-                f"{type(self).__name__}.make_value_estimator: unexpected {hyperparams}."
-            )
-        self._forward_value_estimator_keys()
-        return self
+        return self._make_clipped_td0(value_type, hyperparams, self.actor_critic)
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         td = tensordict.select(
@@ -321,6 +326,21 @@ def make_loss(cfg: DictConfig, actor, critic, max_action: float):
     loss = HERDDPGLoss(actor, critic, action_l2=cfg.optim.action_l2, max_action=max_action)
     loss.make_value_estimator(gamma=cfg.env.gamma)
     return loss, SoftUpdate(loss, eps=cfg.optim.polyak)
+
+
+def make_loss_optimizer(cfg: DictConfig, loss, *more: torch.optim.Optimizer):
+    """One grouped fused Adam over a TD3Loss's or SACLoss's actor and (stacked) critics, plus
+    ``more`` (SAC's temperature): the critics' trained parameters are the loss's stacked copies,
+    not the critic module's."""
+    return group_optimizers(
+        torch.optim.Adam(
+            loss.actor_network_params.values(True, True), lr=cfg.optim.actor_lr, fused=True
+        ),
+        torch.optim.Adam(
+            loss.qvalue_network_params.values(True, True), lr=cfg.optim.critic_lr, fused=True
+        ),
+        *more,
+    )
 
 
 def make_optimizers(cfg: DictConfig, actor, critic) -> torch.optim.Optimizer:

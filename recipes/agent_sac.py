@@ -9,6 +9,7 @@ from agent import (
     HERLossMixin,
     make_critic,
     make_exploration,
+    make_loss_optimizer,
     make_mlp,
     make_normalizers,
     normalize_modules,
@@ -17,7 +18,7 @@ from omegaconf import DictConfig
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torchrl.envs import TransformedEnv
 from torchrl.modules import ProbabilisticActor, TanhNormal
-from torchrl.objectives import SACLoss, SoftUpdate, group_optimizers
+from torchrl.objectives import SACLoss, SoftUpdate
 
 
 class HERSACLoss(HERLossMixin, SACLoss):
@@ -93,15 +94,8 @@ def make_sac(cfg: DictConfig, env: TransformedEnv, device):
         action_spec=env.action_spec_unbatched.to(device),
     )
     loss.make_value_estimator(gamma=cfg.env.gamma)
-    optimizer = group_optimizers(
-        torch.optim.Adam(
-            loss.actor_network_params.values(True, True), lr=cfg.optim.actor_lr, fused=True
-        ),
-        torch.optim.Adam(
-            loss.qvalue_network_params.values(True, True), lr=cfg.optim.critic_lr, fused=True
-        ),
-        torch.optim.Adam([loss.log_alpha], lr=cfg.algo.alpha_lr, fused=True),
-    )
+    alpha_optimizer = torch.optim.Adam([loss.log_alpha], lr=cfg.algo.alpha_lr, fused=True)
+    optimizer = make_loss_optimizer(cfg, loss, alpha_optimizer)
     exploration_policy = make_exploration(cfg, env, actor, device)
     return (
         actor,

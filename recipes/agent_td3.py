@@ -6,12 +6,11 @@ smoothing noise and delayed actor updates (``docs/recipe.md``, Algorithms)."""
 from __future__ import annotations
 
 import torch
-from agent import HERLossMixin, clipped_td0, make_agent, max_action
+from agent import HERLossMixin, make_agent, make_loss_optimizer, max_action
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl.envs import TransformedEnv
-from torchrl.objectives import SoftUpdate, TD3Loss, group_optimizers
-from torchrl.objectives.utils import ValueEstimators
+from torchrl.objectives import SoftUpdate, TD3Loss
 
 
 class HERTD3Loss(HERLossMixin, TD3Loss):
@@ -37,17 +36,7 @@ class HERTD3Loss(HERLossMixin, TD3Loss):
         self._share_target_buffers("actor_network")
 
     def make_value_estimator(self, value_type=None, **hyperparams):
-        if value_type not in (None, ValueEstimators.TD0):
-            raise NotImplementedError(
-                f"{type(self).__name__} clips TD(0) targets only; got {value_type}."
-            )
-        super().make_value_estimator(clipped_td0(hyperparams.pop("gamma"), None))
-        if hyperparams:
-            raise TypeError(
-                f"{type(self).__name__}.make_value_estimator: unexpected {hyperparams}."
-            )
-        self._forward_value_estimator_keys()
-        return self
+        return self._make_clipped_td0(value_type, hyperparams, None)  # next value: min of twins
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         td = tensordict.select(*self.actor_network.in_keys, strict=False).detach()
@@ -80,14 +69,7 @@ def make_td3(cfg: DictConfig, env: TransformedEnv, device):
         noise_clip=cfg.algo.noise_clip * max_u,
     )
     loss.make_value_estimator(gamma=cfg.env.gamma)
-    optimizer = group_optimizers(
-        torch.optim.Adam(
-            loss.actor_network_params.values(True, True), lr=cfg.optim.actor_lr, fused=True
-        ),
-        torch.optim.Adam(
-            loss.qvalue_network_params.values(True, True), lr=cfg.optim.critic_lr, fused=True
-        ),
-    )
+    optimizer = make_loss_optimizer(cfg, loss)
     return (
         actor,
         exploration_policy,

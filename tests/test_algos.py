@@ -1,6 +1,6 @@
-"""algo=td3 and algo=sac (recipes/agent_td3.py, agent_sac.py, learners.py): they learn
-FetchReach, and their losses keep the HER baselines' tricks, checked against values worked out
-here from the networks' own layers (their exact resume is tested in test_recipe.py)."""
+"""algo=td3 and algo=sac (recipes/agent_td3.py, agent_sac.py, learners.py): their losses keep
+the HER baselines' tricks, checked against values worked out here from the networks' own layers.
+test_recipe.py runs them end to end (FetchReach learning, exact resume)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import sys
 
 import pytest
 import torch
-from test_recipe import ROOT, compose, run, scalar
+from test_recipe import ROOT, compose
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 sys.path.insert(0, str(ROOT / "recipes"))
@@ -55,31 +55,7 @@ def by_hand_stats(x: torch.Tensor):
     return mean.float(), std.float()
 
 
-# ---- end to end ---------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("algo", ["td3", "sac"])
-def test_fetch_reach_learns(tmp_path, algo):
-    """FetchReach-v4, EBP, one worker: test success >= 0.9 within 4 epochs of 10 cycles, the
-    bar the DDPG test sets."""
-    run_dir = tmp_path / algo
-    out = run(
-        "env=fetch_reach",
-        f"algo={algo}",
-        "sampler=ebp",
-        "seed=1",
-        "epochs=4",
-        "cycles=10",
-        "buffer_size=20000",
-        f"run_dir={run_dir}",
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    success = scalar(run_dir, "test/success")
-    assert [step for step, _ in success] == [1000, 2000, 3000, 4000]
-    assert max(value for _, value in success) >= 0.9, success
-    logged = {p.stem for p in (run_dir / "scalars" / "train").glob("*.csv")}
-    extra = {"td3": {"action_l2", "q_mean"}, "sac": {"alpha", "entropy"}}[algo]
-    assert logged == {"success", "loss_actor", "loss_critic"} | extra
+# ---- config ----------------------------------------------------------------------------------
 
 
 def test_algo_presets_and_their_bad_values():

@@ -33,16 +33,22 @@ SAMPLING_KEYS = {
 }
 
 
+def run_quick(script: Path, out: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+    """``script --quick --out out``; asserts it exits 0, with its output's tail if not."""
+    proc = subprocess.run(
+        [sys.executable, str(script), "--quick", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
-    proc = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    proc = run_quick(SCRIPT, out, timeout=600)
     assert "PASS" in proc.stdout or "MISS" in proc.stdout or "N/A" in proc.stdout
     assert (out / "sampler_throughput.png").stat().st_size > 0
     return json.loads((out / "sampler_throughput.json").read_text())
@@ -104,13 +110,7 @@ TRAINING_SCRIPT = SCRIPT.parent / "training_overhead.py"
 def test_training_overhead_quick_writes_its_schema(tmp_path):
     """benchmarks/training_overhead.py --quick: every arm timed, ratios and targets reported."""
     pytest.importorskip("stable_baselines3", reason="its SB3 arm needs the [bench] extra")
-    proc = subprocess.run(
-        [sys.executable, str(TRAINING_SCRIPT), "--quick", "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    proc = run_quick(TRAINING_SCRIPT, tmp_path, timeout=300)
     assert "PASS" in proc.stdout or "MISS" in proc.stdout
     report = json.loads((tmp_path / "training_overhead.json").read_text())
     meta = report["meta"]
@@ -142,13 +142,7 @@ def test_training_overhead_quick_writes_its_schema(tmp_path):
 
 def test_collector_scaling_quick_writes_its_schema(tmp_path):
     script = SCRIPT.parent / "collector_scaling.py"
-    proc = subprocess.run(
-        [sys.executable, str(script), "--quick", "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    run_quick(script, tmp_path, timeout=600)
     report = json.loads((tmp_path / "collector_scaling.json").read_text())
     assert report["meta"]["quick"] is True and report["meta"]["versions"]["torchrl"]
     results = report["results"]
@@ -186,13 +180,7 @@ def test_quick_runs_never_write_over_the_committed_results():
 
 def test_algo_speed_quick_writes_its_schema(tmp_path):
     script = SCRIPT.parent / "algo_speed.py"
-    proc = subprocess.run(
-        [sys.executable, str(script), "--quick", "--out", str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    run_quick(script, tmp_path, timeout=600)
     report = json.loads((tmp_path / "algo_speed.json").read_text())
     assert report["meta"]["quick"] is True and report["meta"]["versions"]["torchrl"]
     results = report["results"]

@@ -69,11 +69,14 @@ def compose(*overrides: str):
 # ---- end to end ---------------------------------------------------------------------------
 
 
-def test_fetch_reach_learns_with_ebp(tmp_path):
-    """FetchReach-v4, EBP, one worker: test success >= 0.9 within 4 epochs of 10 cycles."""
+@pytest.mark.parametrize("algo", ["ddpg", "td3", "sac"])
+def test_fetch_reach_learns_with_ebp(tmp_path, algo):
+    """FetchReach-v4, EBP, one worker: test success >= 0.9 within 4 epochs of 10 cycles, with
+    each algo's own training metrics logged."""
     run_dir = tmp_path / "reach"
     out = run(
         "env=fetch_reach",
+        f"algo={algo}",
         "sampler=ebp",
         "seed=1",
         "epochs=4",
@@ -91,6 +94,9 @@ def test_fetch_reach_learns_with_ebp(tmp_path):
     ]  # 10 cycles x 2 episodes x 50 steps
     assert max(value for _, value in success) >= 0.9, success  # 9 of 10 episodes
     assert scalar(run_dir, "buffer/transitions")[-1] == (4000, 4000.0)
+    logged = {path.stem for path in (run_dir / "scalars" / "train").glob("*.csv")}
+    own = {"sac": {"alpha", "entropy"}}.get(algo, {"action_l2", "q_mean"})
+    assert logged == {"success", "loss_actor", "loss_critic"} | own
     plot = subprocess.run(
         [sys.executable, str(PLOT), str(run_dir), "-o", str(tmp_path / "c.png")],
         capture_output=True,
