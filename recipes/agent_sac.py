@@ -53,7 +53,7 @@ def make_sac_actor(cfg: DictConfig, env: TransformedEnv, normalizers, device) ->
     """``a = max_u·tanh(u)``, ``u ~ N(μ(ô, ĝ), σ(ô, ĝ)²)``: one MLP gives ``[μ, σ]``
     (``NormalParamExtractor``: σ by a biased softplus). Deterministic (test) actions are
     ``max_u·tanh(μ)``."""
-    spec = env.action_spec_unbatched
+    spec = env.action_spec_unbatched.to(device)  # the bounds of TanhNormal, on the device
     action_dim = spec.shape[-1]
     net = TensorDictSequential(
         *normalize_modules(normalizers),

@@ -245,3 +245,23 @@ def test_energy_td_correlation_of_each_algo_is_its_learners_abs_td_error():
             abs_td = learner.abs_td_error(batch.clone())
             expected = sorted([abs_td[:25].mean().item(), abs_td[25:].mean().item()])
             assert sorted(out["abs_td_error"].tolist()) == pytest.approx(expected, rel=1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("algo", ["ddpg", "td3", "sac"])
+def test_learner_updates_and_acts_on_cuda(algo):
+    cfg = compose("env=fetch_reach", f"algo={algo}")
+    env = utils.env_maker(cfg.env)()
+    cuda = torch.device("cuda")
+    actor, policy, normalizers, learner = learners.make_learner(cfg, env, cuda)
+    with torch.no_grad():
+        batch = env.rollout(50, break_when_any_done=False).to(cuda)  # random actions
+    env.close()
+    normalizers[0].update(batch["observation"])
+    metrics, abs_td = learner.update(batch.clone(), 0)
+    assert abs_td.device.type == "cuda" and abs_td.shape == (50,)
+    assert all(value.device.type == "cuda" for value in metrics.values())
+    learner.target_updater.step()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = actor(batch.select("observation", "desired_goal"))["action"]
+    assert action.device.type == "cuda" and action.abs().max() <= 1
