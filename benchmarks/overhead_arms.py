@@ -18,6 +18,7 @@ sys.path.insert(0, str(RECIPES))
 
 import agent as recipe_agent  # noqa: E402  (recipes/agent.py)
 import checkpoints  # noqa: E402  (recipes/checkpoints.py)
+import learners  # noqa: E402  (recipes/learners.py)
 import numpy as np  # noqa: E402
 import run_logs  # noqa: E402
 import torch  # noqa: E402
@@ -92,13 +93,10 @@ class RecipeArm:
         recipe.seed_everything(cfg.seed)
         reward_fn = recipe.make_reward_fn(cfg.env)
         env = recipe.make_env(cfg.env)
-        self.actor, critic, exploration, self.normalizers = recipe_agent.make_agent(
+        self.actor, exploration, self.normalizers, self.learner = learners.make_learner(
             cfg, env, self.device
         )
-        max_u = float(env.action_spec_unbatched.space.high.max())
         env.close()
-        self.loss, self.target_updater = recipe_agent.make_loss(cfg, self.actor, critic, max_u)
-        self.optimizer = recipe_agent.make_optimizers(cfg, self.actor, critic)
         self.rb = recipe.make_replay_buffer(cfg, reward_fn)
         self.energy = recipe.make_energy(cfg.env)
         self.collector = workers.make_collector(
@@ -147,17 +145,14 @@ class RecipeArm:
                 rb.sampler.beta = recipe.per_beta(cfg, self.updates, recipe.anneal_updates(cfg))
             batch = rb.sample()
             t1 = time.perf_counter()
-            loss = self.loss(batch.to(self.device))
-            self.optimizer.zero_grad()
-            (loss["loss_actor"] + loss["loss_value"]).backward()
-            self.optimizer.step()
+            _, abs_td_error = self.learner.update(batch.to(self.device), self.updates)
             if per:
-                rb.update_priority(batch["index"], loss["td_error"].sqrt().cpu())
+                rb.update_priority(batch["index"], abs_td_error.cpu())
             self.updates += 1
             t2 = time.perf_counter()
             sample, update = sample + t1 - t0, update + t2 - t1
         t0 = time.perf_counter()
-        self.target_updater.step()
+        self.learner.target_updater.step()
         update += time.perf_counter() - t0
         if timed:
             for phase, seconds in zip(PHASES, (collect, sample, update), strict=True):
@@ -182,7 +177,13 @@ class RecipeArm:
         t1 = time.perf_counter()
         self.progress.env_steps = self.env_steps
         checkpoints.save_checkpoint(
-            self.run_dir, cfg, self.progress, self.loss, self.optimizer, self.rb, self.logger
+            self.run_dir,
+            cfg,
+            self.progress,
+            self.learner.loss_module,
+            self.learner.optimizer,
+            self.rb,
+            self.logger,
         )
         t2 = time.perf_counter()
         self.times["test"].append(t1 - t0)

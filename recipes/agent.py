@@ -331,14 +331,14 @@ def make_loss(cfg: DictConfig, actor, critic, max_action: float):
 def make_loss_optimizer(cfg: DictConfig, loss, *more: torch.optim.Optimizer):
     """One grouped fused Adam over a TD3Loss's or SACLoss's actor and (stacked) critics, plus
     ``more`` (SAC's temperature): the critics' trained parameters are the loss's stacked copies,
-    not the critic module's."""
+    not the critic module's; the losses' buffers (normaliser statistics, bounds) are left out."""
+
+    def trained(params):
+        return [p for p in params.values(True, True) if isinstance(p, nn.Parameter)]
+
     return group_optimizers(
-        torch.optim.Adam(
-            loss.actor_network_params.values(True, True), lr=cfg.optim.actor_lr, fused=True
-        ),
-        torch.optim.Adam(
-            loss.qvalue_network_params.values(True, True), lr=cfg.optim.critic_lr, fused=True
-        ),
+        torch.optim.Adam(trained(loss.actor_network_params), lr=cfg.optim.actor_lr, fused=True),
+        torch.optim.Adam(trained(loss.qvalue_network_params), lr=cfg.optim.critic_lr, fused=True),
         *more,
     )
 

@@ -27,7 +27,9 @@ class HERTD3Loss(HERLossMixin, TD3Loss):
        copy of the critic's buffers per critic, which a later normaliser update would not reach.
 
     ``value_loss`` and ``actor_loss`` are called separately by the update (the actor every
-    ``policy_delay`` critic updates); ``td_error`` is ``δ²`` per critic, ``[2, B]``.
+    ``policy_delay`` critic updates) on the same critic weights and summed into one step, as the
+    DDPG of the HER baselines steps both at once (Fujimoto's TD3 steps the critics first and
+    then reads the stepped critic in the actor loss); ``td_error`` is ``δ²`` per critic, ``[2, B]``.
     """
 
     def __init__(self, actor_network, qvalue_network, *, action_l2: float, **kwargs):

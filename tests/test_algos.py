@@ -63,6 +63,9 @@ def test_algo_presets_and_their_bad_values():
     assert (sac.optim.action_l2, sac.exploration.noise_eps, sac.exploration.random_eps) == (0, 0, 0)
     assert compose("env=fetch_reach", "algo=td3").optim.action_l2 == 1.0  # as DDPG
     assert compose("env=fetch_reach").algo.name == "ddpg"
+    assert compose("env=fetch_reach").run_dir == "runs/fetch_reach/ebp/seed1"
+    assert compose("env=fetch_reach", "algo=td3").run_dir == "runs/td3/fetch_reach/ebp/seed1"
+    assert compose("env=fetch_reach", "algo=sac", "run_dir=x").run_dir == "x"
     for overrides, message in [
         (["algo=sac", "optim.action_l2=1.0"], "optim.action_l2=1.0: expected 0: SAC's actor"),
         (["algo=td3", "algo.policy_delay=0"], "algo.policy_delay=0: expected an int >= 1"),
@@ -229,6 +232,9 @@ def test_sac_update_returns_the_losses_priorities_and_moves_the_temperature():
 
 
 def test_energy_td_correlation_of_each_algo_is_its_learners_abs_td_error():
+    """The analysis scores the buffer's trajectories with the learner's |δ| (TD3's noise and
+    SAC's actions drawn from the caller's RNG state, forked): per-trajectory means of the
+    learner's own scores of the same rows in the same order, and the RNG left as it was."""
     from torchrl_ebp.analysis import energy_td_correlation
 
     for algo in ("ddpg", "td3", "sac"):
@@ -236,15 +242,47 @@ def test_energy_td_correlation_of_each_algo_is_its_learners_abs_td_error():
         rb = utils.make_replay_buffer(cfg, utils.make_reward_fn(cfg.env))
         batch["collector", "traj_ids"] = torch.arange(50) // 25
         batch["next", "done"][[24, 49]] = True
+        batch["achieved_goal"][25:] += 0.05  # the two trajectories' energies differ
         rb.extend(utils.make_energy(cfg.env)(batch))
         state = torch.get_rng_state()
         out = energy_td_correlation(rb, learner.abs_td_error, generator=torch.Generator())
         assert torch.equal(torch.get_rng_state(), state), algo  # scoring drew from a fork
         assert out["trajectories"] == 2, algo
-        if algo == "ddpg":  # deterministic scoring: the per-trajectory means of |δ|
-            abs_td = learner.abs_td_error(batch.clone())
-            expected = sorted([abs_td[:25].mean().item(), abs_td[25:].mean().item()])
-            assert sorted(out["abs_td_error"].tolist()) == pytest.approx(expected, rel=1e-5)
+        stored = rb.storage[torch.arange(50)]
+        energy = stored["next", "trajectory_energy"][[24, 49]].reshape(-1)
+        first = 0 if out["energy"][0] == energy[0] else 1  # the order the analysis scored in
+        rows = torch.cat([torch.arange(25) + 25 * first, torch.arange(25) + 25 * (1 - first)])
+        with torch.random.fork_rng(devices=[]):
+            abs_td = learner.abs_td_error(stored[rows])
+        expected = torch.stack([abs_td[:25].mean(), abs_td[25:].mean()]).double()
+        torch.testing.assert_close(out["abs_td_error"], expected, rtol=1e-5, atol=0), algo
+
+
+def test_td3_importance_weights_weight_the_twin_critic_loss_only():
+    *_, learner, batch = build("algo=td3", "sampler=per")
+    loss = learner.loss_module
+    weights = torch.linspace(0.1, 1.0, batch.numel())
+    weighted = batch.clone()
+    weighted["priority_weight"] = weights
+    torch.manual_seed(0)
+    plain_critic, meta = loss.value_loss(batch.clone())
+    torch.manual_seed(0)
+    critic, _ = loss.value_loss(weighted)
+    by_hand = (weights * meta["td_error"].detach().sum(0)).mean()  # mean(w·Σ_k δ_k²)
+    torch.testing.assert_close(critic, by_hand)
+    torch.testing.assert_close(plain_critic, meta["td_error"].detach().sum(0).mean())
+    torch.testing.assert_close(loss.actor_loss(weighted)[0], loss.actor_loss(batch.clone())[0])
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_the_optimiser_trains_every_loss_parameter_and_nothing_else(algo):
+    *_, learner, _ = build(f"algo={algo}")
+    trained = [p for group in learner.optimizer.param_groups for p in group["params"]]
+    assert {id(p) for p in trained} == {id(p) for p in learner.loss_module.parameters()}
+    assert len(trained) == len({id(p) for p in trained})
+    assert all(isinstance(p, torch.nn.Parameter) for p in trained)
+    shapes = {tuple(p.shape) for p in learner.loss_module.qvalue_network_params.values(True, True)}
+    assert (2, 256, 256) in shapes  # the twin critics' stacked hidden layers
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")

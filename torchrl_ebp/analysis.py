@@ -73,7 +73,8 @@ def energy_td_correlation(
     last = index.record_slots[rows, lengths - 1]
     energy = rb.storage[last].get(energy_key).reshape(-1).double().cpu()
     score = _abs_td_error(td_error)
-    with torch.random.fork_rng(devices=list(range(torch.cuda.device_count()))):
+    cuda = list(range(torch.cuda.device_count())) if torch.cuda.is_initialized() else []
+    with torch.random.fork_rng(devices=cuda):  # no CUDA context for a CPU-only caller
         abs_td = torch.cat(
             [score(rb.storage[chunk]).reshape(-1) for chunk in slots.split(chunk_size)]
         )

@@ -1,6 +1,7 @@
 # @package _global_
 # SAC (Haarnoja et al. 2018, v2: twin critics, automatic temperature) with the HER normalisers
 # and schedule (recipes/agent_sac.py). It explores by sampling its own tanh-Gaussian policy.
+run_dir: runs/sac/${env.name}/${sampler.name}/seed${seed}   # as experiments.py --algo sac
 algo:
   name: sac
   alpha_init: 0.1         # initial temperature alpha (1.0 learned FetchReach slower: docs/recipe.md)
