@@ -1,15 +1,18 @@
-"""DDPG + HER with Energy-Based Prioritization (Zhao & Tresp, CoRL 2018), uniform HER or PER.
+"""DDPG + HER with Energy-Based Prioritization (Zhao & Tresp, CoRL 2018), uniform HER or PER;
+TD3 or SAC in place of DDPG with ``algo=``.
 
     python recipes/ddpg_her_ebp.py env=fetch_push sampler=ebp seed=1
+    python recipes/ddpg_her_ebp.py env=fetch_push algo=sac sampler=ebp seed=1
     python recipes/ddpg_her_ebp.py --help
 
 A cycle writes ``episodes_per_cycle`` whole episodes per worker into the replay buffer and
-updates the obs/goal normalisers from them, runs ``batches`` DDPG updates per worker (or
+updates the obs/goal normalisers from them, runs ``batches`` gradient updates per worker (or
 ``collector.utd_ratio`` per env step) on relabeled batches, then one polyak update of the
 targets. An epoch is ``cycles`` cycles, then ``eval_episodes`` deterministic episodes per
 worker (success = ``is_success`` at the last step), logging and a checkpoint. Workers are local
 processes or Ray actors (``workers.py``); the learner and the buffer stay in this process. The
-builders are in ``utils.py`` (env, buffer), ``agent.py`` (nets, loss) and ``checkpoints.py``;
+builders are in ``utils.py`` (env, buffer), ``learners.py`` (the algo: nets, loss, update
+rule; ``agent.py``, ``agent_td3.py``, ``agent_sac.py``) and ``checkpoints.py``;
 the hyperparameters in ``config/``.
 """
 

@@ -77,10 +77,11 @@ hydra:
   help:
     app_name: ddpg_her_ebp
     header: |
-      DDPG + HER with Energy-Based Prioritization (EBP), uniform HER or PER on the
-      gymnasium-robotics Fetch and ShadowHand tasks.
+      DDPG (or TD3, SAC) + HER with Energy-Based Prioritization (EBP), uniform HER or PER on
+      the gymnasium-robotics Fetch and ShadowHand tasks.
 
         python recipes/ddpg_her_ebp.py env=fetch_push sampler=ebp seed=1
+        python recipes/ddpg_her_ebp.py env=fetch_push algo=sac sampler=ebp   # algo=ddpg|td3|sac
         python recipes/ddpg_her_ebp.py env=fetch_reach epochs=5 cycles=10 collector.num_workers=2
         python recipes/ddpg_her_ebp.py env=fetch_push collector.backend=ray ray.address=auto \
             collector.num_workers=19
