@@ -51,6 +51,7 @@ def load_runs(env_dir: Path, epochs: int | None = None) -> dict[str, list[dict]]
             steps, success, wall = steps[:epochs], success[:epochs], wall[:epochs]
         run = {
             "seed": seed_dir.name,
+            "algo": _algo(seed_dir),
             "status": status,
             "steps": steps,
             "success": success,
@@ -65,6 +66,16 @@ def load_runs(env_dir: Path, epochs: int | None = None) -> dict[str, list[dict]]
             run[key] = (run[key][0][at], run[key][1][at])
         runs.setdefault(seed_dir.parent.name, []).append(run)
     return runs
+
+
+def _algo(seed_dir: Path) -> str:
+    """The run's ``algo.name`` (``ddpg`` for runs from before ``algo=`` existed)."""
+    config = seed_dir / "config.yaml"
+    if not config.is_file():
+        return "ddpg"
+    from omegaconf import OmegaConf
+
+    return OmegaConf.select(OmegaConf.load(config), "algo.name", default="ddpg")
 
 
 def mean_curve(runs: list[dict], last_step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -109,8 +120,13 @@ def report_env(
     base_final = base[1][-1] if base is not None else float("nan")
     base_steps = steps_to_reach(base[0], base[1], base_final) if base is not None else float("nan")
     base_epoch = np.mean([np.median(r["epoch_s"]) for r in runs["uniform"]]) if base else np.nan
+    algos = sorted({run["algo"] for arm in arms for run in runs[arm]})
+    if len(algos) > 1:
+        raise SystemExit(
+            f"{env_dir}: its runs mix learners ({', '.join(algos)}); report each apart."
+        )
     lines = [
-        f"### {env_dir.name}",
+        f"### {env_dir.name}" + ("" if algos == ["ddpg"] else f" (algo={algos[0]})"),
         "",
         f"Equal env steps = {common:.0f}. Sample efficiency = env steps for HER to reach its "
         f"final success ({base_final:.3f}) / env steps for the arm to reach it"

@@ -171,3 +171,22 @@ def test_algo_is_passed_to_the_recipe_and_picks_default_dirs(tmp_path):
         [*command, "algo=td3"], cwd=ROOT, capture_output=True, text=True, timeout=60
     )
     assert refused.returncode != 0 and "pass the learner as --algo NAME" in refused.stderr
+
+
+def test_report_names_the_learner_and_refuses_to_mix_learners(tmp_path):
+    results = tmp_path / "results"
+    fake_run(results, "uniform", 1, [0.0, 0.5])
+    fake_run(results, "ebp", 1, [0.5, 1.0])
+    for arm in ("uniform", "ebp"):
+        (results / "push" / arm / "seed1" / "config.yaml").write_text("algo:\n  name: sac\n")
+
+    def report():
+        command = [sys.executable, "recipes/report.py", str(results)]
+        return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+    out = report()
+    assert out.returncode == 0, out.stderr
+    assert "### push (algo=sac)" in out.stdout
+    (results / "push" / "ebp" / "seed1" / "config.yaml").write_text("seed: 1\n")  # no algo: ddpg
+    out = report()
+    assert out.returncode != 0 and "its runs mix learners (ddpg, sac)" in out.stderr
