@@ -18,7 +18,7 @@ from omegaconf import DictConfig
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torchrl.envs import TransformedEnv
 from torchrl.modules import ProbabilisticActor, TanhNormal
-from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives import SACLoss
 
 
 class HERSACLoss(HERLossMixin, SACLoss):
@@ -75,11 +75,12 @@ def make_sac_actor(cfg: DictConfig, env: TransformedEnv, normalizers, device) ->
 
 def make_sac(cfg: DictConfig, env: TransformedEnv, device):
     """Actor, twin critics, the exploration policy (the actor's own samples, plus DDPG's noise
-    and random actions where ``exploration.*`` > 0; the preset sets both to 0), the loss with its
-    ``SoftUpdate`` and one grouped Adam (actor, critics, ``log α``).
+    and random actions where ``exploration.*`` > 0; the preset sets both to 0), the loss and one
+    grouped Adam (actor, critics, ``log α``).
 
     Returns:
-        ``actor, exploration_policy, normalizers, loss, target_updater, optimizer``.
+        ``actor, exploration_policy, normalizers, loss, optimizer`` (``make_learner`` adds the
+        ``SoftUpdate``).
     """
     normalizers = make_normalizers(cfg, env)
     actor = make_sac_actor(cfg, env, normalizers, device)
@@ -97,11 +98,4 @@ def make_sac(cfg: DictConfig, env: TransformedEnv, device):
     alpha_optimizer = torch.optim.Adam([loss.log_alpha], lr=cfg.algo.alpha_lr, fused=True)
     optimizer = make_loss_optimizer(cfg, loss, alpha_optimizer)
     exploration_policy = make_exploration(cfg, env, actor, device)
-    return (
-        actor,
-        exploration_policy,
-        normalizers,
-        loss,
-        SoftUpdate(loss, eps=cfg.optim.polyak),
-        optimizer,
-    )
+    return actor, exploration_policy, normalizers, loss, optimizer

@@ -10,7 +10,7 @@ from agent import HERLossMixin, make_agent, make_loss_optimizer, max_action
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl.envs import TransformedEnv
-from torchrl.objectives import SoftUpdate, TD3Loss
+from torchrl.objectives import TD3Loss
 
 
 class HERTD3Loss(HERLossMixin, TD3Loss):
@@ -53,11 +53,12 @@ class HERTD3Loss(HERLossMixin, TD3Loss):
 
 
 def make_td3(cfg: DictConfig, env: TransformedEnv, device):
-    """Actor, twin critics (one module, stacked by the loss), DDPG's exploration, the loss with
-    its ``SoftUpdate`` and one grouped Adam (actor, critics).
+    """Actor, twin critics (one module, stacked by the loss), DDPG's exploration, the loss and
+    one grouped Adam (actor, critics).
 
     Returns:
-        ``actor, exploration_policy, normalizers, loss, target_updater, optimizer``.
+        ``actor, exploration_policy, normalizers, loss, optimizer`` (``make_learner`` adds the
+        ``SoftUpdate``).
     """
     actor, critic, exploration_policy, normalizers = make_agent(cfg, env, device, own_stats=False)
     max_u = max_action(env)
@@ -72,11 +73,4 @@ def make_td3(cfg: DictConfig, env: TransformedEnv, device):
     )
     loss.make_value_estimator(gamma=cfg.env.gamma)
     optimizer = make_loss_optimizer(cfg, loss)
-    return (
-        actor,
-        exploration_policy,
-        normalizers,
-        loss,
-        SoftUpdate(loss, eps=cfg.optim.polyak),
-        optimizer,
-    )
+    return actor, exploration_policy, normalizers, loss, optimizer

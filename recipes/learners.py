@@ -105,9 +105,8 @@ def make_learner(cfg: DictConfig, env: TransformedEnv, device):
         optimizer = make_optimizers(cfg, actor, critic)  # actor and critic Adam, grouped
     elif name in ("td3", "sac"):
         make = make_td3 if name == "td3" else make_sac
-        actor, exploration_policy, normalizers, loss, target_updater, optimizer = make(
-            cfg, env, device
-        )
+        actor, exploration_policy, normalizers, loss, optimizer = make(cfg, env, device)
+        target_updater = SoftUpdate(loss, eps=cfg.optim.polyak)
     else:
         raise ValueError(f"algo.name={name!r}: expected one of {sorted(UPDATES)}.")
     delay = cfg.algo.policy_delay if name == "td3" else 1
