@@ -138,7 +138,11 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
 
 # Keys added to the config after runs were saved, with the value that means what those runs
 # did: a checkpoint without one is compared as if it had that value.
-ADDED_KEYS = {("collector", "batch_episodes"): False, ("algo", "name"): "ddpg"}
+ADDED_KEYS = {
+    ("collector", "batch_episodes"): False,
+    ("algo", "name"): "ddpg",
+    ("buffer_device",): "cpu",
+}
 
 
 def _with_added_keys(saved: dict) -> dict:

@@ -110,6 +110,7 @@ def main(cfg: DictConfig) -> None:
     check_config(cfg)
     run_dir, checkpoint = prepare_run_dir(cfg)
     device = resolve_device(cfg.device)
+    resolve_device(cfg.buffer_device, "buffer_device")  # checked before any work
     logger = make_logger(cfg, run_dir, None if checkpoint is None else checkpoint["logger"])
     if checkpoint is not None:  # a kill after an epoch's log, before its checkpoint: take it back
         rewind_logs(logger, cfg.logger.backend, run_dir, checkpoint["progress"]["env_steps"])

@@ -46,15 +46,17 @@ def presets(group: str) -> list[str]:
     return sorted(path.stem for path in (CONFIG_DIR / group).glob("*.yaml"))
 
 
-def resolve_device(device: str) -> torch.device:
-    """``auto`` is CUDA when present, else CPU; an explicit ``cuda`` needs a GPU."""
+def resolve_device(device: str, key: str = "device") -> torch.device:
+    """``auto`` is CUDA when present, else CPU; an explicit ``cuda`` needs a GPU. ``key`` names
+    the config key in the errors."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(device)
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"{key}={device!r}: expected auto, cpu, cuda or cuda:N ({err}).") from err
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(
-            f"device={device} but no CUDA device is available; use device=auto or cpu."
-        )
+        raise ValueError(f"{key}={device} but no CUDA device is available; use {key}=auto or cpu.")
     return device
 
 
@@ -205,7 +207,8 @@ def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> 
 
 def make_replay_buffer(cfg: DictConfig, reward_fn: Callable) -> TensorDictReplayBuffer:
     """A stock TorchRL buffer whose sampler draws (EBP, uniform or PER) and relabels (HER);
-    its storage is ``LazyTensorStorage`` reading batches with ``index_select``.
+    its storage is ``LazyTensorStorage`` reading batches with ``index_select``, on
+    ``buffer_device``.
 
     ``rb.sample()`` ``[B]`` has ``desired_goal``, ``("next", "desired_goal")`` and
     ``("next", "reward")`` relabeled, plus ``her_relabeled``, ``index`` and, for PER,
@@ -229,9 +232,10 @@ def make_replay_buffer(cfg: DictConfig, reward_fn: Callable) -> TensorDictReplay
         sampler = EnergyPrioritizedSampler(**her, prioritize=False)
     else:
         raise ValueError(f"sampler.name={name!r}: expected one of {presets('sampler')}.")
-    return TensorDictReplayBuffer(
-        storage=IndexSelectStorage(cfg.buffer_size), sampler=sampler, batch_size=cfg.batch_size
+    storage = IndexSelectStorage(
+        cfg.buffer_size, device=resolve_device(cfg.buffer_device, "buffer_device")
     )
+    return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=cfg.batch_size)
 
 
 def _int_at_least(low: int):

@@ -303,3 +303,21 @@ def test_learner_updates_and_acts_on_cuda(algo):
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         action = actor(batch.select("observation", "desired_goal"))["action"]
     assert action.device.type == "cuda" and action.abs().max() <= 1
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("algo, sampler", [("ddpg", "ebp"), ("sac", "uniform")])
+def test_recipe_with_learner_and_buffer_on_cuda_resumes_exactly(tmp_path, algo, sampler):
+    """``device=cuda buffer_device=cuda``: batches are drawn, relabeled and learned from on the
+    GPU; a run stopped after epoch 1 and resumed logs what an unstopped run logs."""
+    from test_recipe import TINY, run, scalar
+
+    args = ["env=fetch_reach", f"algo={algo}", f"sampler={sampler}", "device=cuda"]
+    args += ["buffer_device=cuda", *TINY]
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert run(*args, "epochs=2", f"run_dir={whole}").returncode == 0
+    assert run(*args, "epochs=1", f"run_dir={part}").returncode == 0
+    resumed = run(*args, "epochs=2", f"resume={part}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    for name in ("test/success", "train/loss_critic", "train/loss_actor", "buffer/energy_mean"):
+        assert scalar(part, name) == scalar(whole, name), name

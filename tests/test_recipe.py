@@ -301,6 +301,8 @@ def test_resume_refuses_bad_paths_and_configs(tmp_path):
         (["env=fetch_reach"], {"MUJOCO_GL": "no-such-backend"}, "unset MUJOCO_GL"),
         (["logger=wandb"], None, "pip install wandb"),
         (["device=cuda"], None, "no CUDA device is available"),
+        (["buffer_device=cuda"], None, "buffer_device=cuda but no CUDA device is available"),
+        (["buffer_device=gpu"], None, "buffer_device='gpu': expected auto, cpu, cuda or cuda:N"),
         (["epochs=0"], None, "epochs=0: expected an int >= 1"),
         (["buffer_size=50"], None, "buffer_size=50: smaller than one cycle's 100 frames"),
     ],
@@ -312,6 +314,8 @@ def test_resume_refuses_bad_paths_and_configs(tmp_path):
         "gl-backend",
         "missing-logger",
         "no-cuda",
+        "no-cuda-buffer",
+        "bad-buffer-device",
         "no-epochs",
         "tiny-buffer",
     ],
@@ -319,7 +323,7 @@ def test_resume_refuses_bad_paths_and_configs(tmp_path):
 def test_bad_input_fails_before_training_with_a_clear_message(tmp_path, overrides, env, message):
     if overrides == ["logger=wandb"] and importlib.util.find_spec("wandb") is not None:
         pytest.skip("wandb is installed")
-    if overrides == ["device=cuda"] and torch.cuda.is_available():
+    if overrides in (["device=cuda"], ["buffer_device=cuda"]) and torch.cuda.is_available():
         pytest.skip("a GPU is present")
     out = run(*overrides, f"run_dir={tmp_path / 'run'}", env=env, timeout=300)
     assert out.returncode != 0

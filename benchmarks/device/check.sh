@@ -11,7 +11,8 @@
 #   env.json              versions, GPU name
 #   cuda_tests.xml/.log   the CUDA cases of the test suite (they skip here)
 #   sampler/              sampler_throughput.py --device cuda: 1e6 transitions, B 256 and 4096
-#   reach/, push/         the recipe: FetchReach 2 epochs and FetchPush 1 epoch, device=cuda
+#   reach/, push/         the recipe: FetchReach 2 epochs (device=cuda) and FetchPush 1 epoch
+#                         (device=cuda buffer_device=cuda)
 #   sync_count.json       host syncs and updates/s of the warm sample + update (B 256, 4864)
 #   check.json            each step's exit status and seconds
 # A failing step is recorded and the next one runs. torch 2.11 there is older than the 2.14 that
@@ -73,7 +74,8 @@ else
 fi
 step sampler 100 "$py" benchmarks/sampler_throughput.py "${sampler[@]}" --out "$OUT/sampler"
 step reach 75 "$py" recipes/ddpg_her_ebp.py "${reach[@]}" device=$device run_dir="$OUT/reach"
-step push 90 "$py" recipes/ddpg_her_ebp.py "${push[@]}" device=$device run_dir="$OUT/push"
+step push 90 "$py" recipes/ddpg_her_ebp.py "${push[@]}" device=$device buffer_device=$device \
+    run_dir="$OUT/push"
 step sync_count 80 "$py" benchmarks/device/sync_count.py --device $device "${sync[@]}" \
     --out "$OUT"
 rm -rf "$OUT"/reach/buffer "$OUT"/reach/checkpoint.pt "$OUT"/push/buffer "$OUT"/push/checkpoint.pt

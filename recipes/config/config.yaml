@@ -25,6 +25,8 @@ batches: 40
 eval_episodes: 10
 batch_size: 256
 buffer_size: 1000000      # transitions
+buffer_device: cpu        # the replay buffer's storage: cpu | auto | cuda | cuda:N; on the
+                          # learner's device, batches are drawn and relabeled there (no copy)
 
 collector:
   num_workers: 1          # envs stepping in parallel, one per worker (the authors ran 19)
