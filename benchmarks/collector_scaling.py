@@ -38,7 +38,6 @@ import ray_cluster  # noqa: E402  (recipes/ray_cluster.py)
 import torch  # noqa: E402
 import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before torchrl)
 import workers  # noqa: E402  (recipes/workers.py)
-from hydra import compose, initialize_config_dir  # noqa: E402
 from machine import machine_info, output_dir  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.envs import ParallelEnv  # noqa: E402
@@ -62,8 +61,7 @@ def config(
         "device=cpu",
         "threads=1",
     ]
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        return compose(config_name="config", overrides=overrides)
+    return recipe.compose_config(*overrides)
 
 
 def parallel_env_collector(cfg, policy):

@@ -25,7 +25,6 @@ import torch  # noqa: E402
 import utils as recipe  # noqa: E402  (recipes/utils.py: imports MuJoCo before torchrl)
 import workers  # noqa: E402  (recipes/workers.py)
 from bare_ddpg_her import BareDDPGHER  # noqa: E402
-from hydra import compose, initialize_config_dir  # noqa: E402
 
 ARMS = ("uniform", "ebp", "per")
 PHASES = ("collect", "sample", "update")
@@ -79,8 +78,7 @@ def recipe_config(sampler: str, sched: dict, seed: int):
         f"buffer_size={sched['buffer_size']}",
         f"eval_episodes={sched['eval_episodes']}",
     ]
-    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base="1.3"):
-        return compose(config_name="config", overrides=overrides)
+    return recipe.compose_config(*overrides)
 
 
 class RecipeArm:

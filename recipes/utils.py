@@ -41,6 +41,15 @@ from torchrl_ebp.transforms import TrajectoryEnergy
 CONFIG_DIR = Path(__file__).parent / "config"
 
 
+def compose_config(*overrides: str) -> DictConfig:
+    """The recipe's config with Hydra overrides, as ``ddpg_her_ebp.py key=value ...`` composes it
+    (for tests and benchmarks that build the recipe's pieces in-process)."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
 def presets(group: str) -> list[str]:
     """The option names of a config group, e.g. ``presets("env")``."""
     return sorted(path.stem for path in (CONFIG_DIR / group).glob("*.yaml"))
@@ -291,6 +300,10 @@ _ALGO_RANGES = {  # the keys of each algo preset (config/algo/)
             lambda v: v == 0,
             "0: SAC's actor loss has no action penalty (its entropy term regularises the actions)",
         ),
+        "algo.target_entropy": (
+            lambda v: v == "auto" or _real_in(-math.inf, math.inf)[0](v),
+            "auto or a finite number",
+        ),
     },
 }
 
@@ -305,13 +318,6 @@ def check_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if not valid(value):
             raise ValueError(f"{key}={value!r}: expected {expected}.")
-    if algo == "sac" and not (
-        cfg.algo.target_entropy == "auto"
-        or _real_in(-math.inf, math.inf)[0](cfg.algo.target_entropy)
-    ):
-        raise ValueError(
-            f"algo.target_entropy={cfg.algo.target_entropy!r}: expected auto or a finite number."
-        )
     hidden = cfg.network.hidden
     if not (len(hidden) and all(_int_at_least(1)[0](width) for width in hidden)):
         raise ValueError(f"network.hidden={list(hidden)!r}: expected a list of ints >= 1.")

@@ -213,10 +213,10 @@ def recipe_utils():
 
 
 def _compose(*overrides):
-    from hydra import compose, initialize_config_dir
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import utils
 
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        return compose("config", overrides=list(overrides))
+    return utils.compose_config(*overrides)
 
 
 @pytest.mark.parametrize(

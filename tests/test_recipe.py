@@ -59,11 +59,7 @@ def checkpoint(run_dir: Path) -> dict:
 
 
 def compose(*overrides: str):
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        return hydra_compose("config", overrides=list(overrides))
+    return utils.compose_config(*overrides)
 
 
 # ---- end to end ---------------------------------------------------------------------------

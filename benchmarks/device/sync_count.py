@@ -4,7 +4,7 @@
     python benchmarks/device/sync_count.py --device cpu --quick --out OUT   # check.sh's dry run
 
 For each buffer placement (``cpu``: the recipe's storage today, batches copied to the learner;
-``device``: ``IndexSelectStorage(..., device=cuda)``, the draw and the relabel on the GPU) and
+``device``: ``buffer_device=cuda``, the draw and the relabel on the GPU) and
 each batch size (256, and 256 × 19 = 4864, the authors' 19-worker effective batch), the recipe's
 EBP buffer is filled with random-action FetchPush episodes and the recipe's DDPG learner
 (``learners.make_learner``) runs warm iterations of ``rb.sample()`` + ``learner.update``.
@@ -31,18 +31,7 @@ import torch  # noqa: E402
 import utils as recipe  # noqa: E402  (recipes/utils.py)
 from machine import machine_info  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
-from torchrl.data import TensorDictReplayBuffer  # noqa: E402
 from workers import number_episodes  # noqa: E402
-
-from torchrl_ebp import IndexSelectStorage  # noqa: E402
-
-
-def compose(*overrides: str):
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        return hydra_compose("config", overrides=list(overrides))
 
 
 def random_episodes(cfg, episodes: int) -> TensorDict:
@@ -55,17 +44,18 @@ def random_episodes(cfg, episodes: int) -> TensorDict:
 
 
 def probe(env_name, device, buffer_on_device: bool, batch_size: int, frames, iters: int) -> dict:
-    cfg = compose(
-        f"env={env_name}", "sampler=ebp", "buffer_size=100000", f"batch_size={batch_size}"
+    cfg = recipe.compose_config(
+        f"env={env_name}",
+        "sampler=ebp",
+        "buffer_size=100000",
+        f"batch_size={batch_size}",
+        f"buffer_device={device if buffer_on_device else 'cpu'}",  # the recipe's buffer_device=
     )
     env = recipe.make_env(cfg.env)
     _, _, normalizers, learner = learners.make_learner(cfg, env, device)
     env.close()
     rb = recipe.make_replay_buffer(cfg, recipe.make_reward_fn(cfg.env))
-    if buffer_on_device:  # the same sampler over a storage on the learner's device
-        storage = IndexSelectStorage(cfg.buffer_size, device=device)
-        rb = TensorDictReplayBuffer(storage=storage, sampler=rb.sampler, batch_size=batch_size)
-    rb.extend(frames.to(device) if buffer_on_device else frames)
+    rb.extend(frames)
     normalizers[0].update(frames["observation"].to(device))
     normalizers[1].update(frames["desired_goal"].to(device))
     cuda = device.type == "cuda"
@@ -108,7 +98,7 @@ def main() -> None:
     args = parser.parse_args()
     device = recipe.resolve_device(args.device)
     env = "fetch_reach" if args.quick else "fetch_push"
-    cfg = compose(f"env={env}", "sampler=ebp", "buffer_size=100000")
+    cfg = recipe.compose_config(f"env={env}", "sampler=ebp", "buffer_size=100000")
     torch.manual_seed(0)
     frames = random_episodes(cfg, 4 if args.quick else 40)
     iters = 5 if args.quick else 200
