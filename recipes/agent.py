@@ -11,15 +11,18 @@ import quiet  # noqa: F401  (first: silences gymnasium-robotics' and TorchRL's s
 import torchrl_ebp.envs  # noqa: F401
 
 # isort: split
+import copy
+
 import torch
 from omegaconf import DictConfig
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import step_mdp
 from torchrl.modules import MLP, AdditiveGaussianModule, EGreedyModule, TanhModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, group_optimizers
-from torchrl.objectives.utils import ValueEstimators
+from torchrl.objectives.utils import ValueEstimators, distance_loss
 from torchrl.objectives.value import TD0Estimator
 
 from torchrl_ebp.her import goal_steps, uniforms
@@ -291,6 +294,11 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
        (:class:`HERLossMixin`); the actor loss ignores them.
     4. The target networks read the online networks' normaliser statistics (:class:`HERLossMixin`).
 
+    ``loss_value`` and ``loss_actor`` run the same steps as ``DDPGLoss``'s on networks bound to
+    their parameters for good (:func:`bind_params`) instead of swapping the parameters in and
+    out on every call (0.8 ms of a 14 ms update here); ``tests/test_recipe.py`` checks them
+    against ``DDPGLoss``'s own, bit for bit.
+
     Output keys: those of ``DDPGLoss`` plus ``action_penalty`` (the penalty before its
     factor; no ``loss_`` prefix: summing every ``loss_*`` key, TorchRL's idiom, counts it once).
     """
@@ -301,24 +309,106 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
         super().__init__(actor_network, value_network, delay_actor=True, delay_value=True, **kwargs)
         self.action_l2, self.max_action = action_l2, max_action
         self._share_target_buffers("actor_network", "value_network")
+        self._bind()
+
+    def _bind(self) -> None:
+        """The four networks an update runs, each holding its parameters (not submodules: the
+        state dict stays ``DDPGLoss``'s). Redone after ``to()`` and ``load_state_dict``."""
+        bound = self.__dict__
+        bound["_actor"] = bind_params(self.actor_network, self.actor_network_params, trained=True)
+        bound["_critic"] = bind_params(self.value_network, self.value_network_params, trained=True)
+        bound["_detached_critic"] = bind_params(
+            self.value_network, self.value_network_params.detach(), trained=False
+        )
+        bound["_target_actor_critic"] = bind_params(
+            self.actor_critic, self._target_params(), trained=False
+        )
+
+    def _target_params(self) -> TensorDictBase:
+        return TensorDict(  # the layout of DDPGLoss._cached_target_params, not cached
+            {"module": {"0": self.target_actor_network_params, "1": self.target_value_network_params}},
+            batch_size=self.target_actor_network_params.batch_size,
+        )
+
+    def _apply(self, *args, **kwargs):
+        out = super()._apply(*args, **kwargs)
+        if "_actor" in self.__dict__:  # not during DDPGLoss.__init__
+            self._bind()
+        return out
+
+    def load_state_dict(self, *args, **kwargs):
+        out = super().load_state_dict(*args, **kwargs)
+        self._bind()
+        return out
 
     def make_value_estimator(self, value_type=None, **hyperparams):
         return self._make_clipped_td0(value_type, hyperparams, self.actor_critic)
+
+    def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        weights = self._maybe_get_priority_weight(tensordict)
+        td = self._critic(tensordict.select(*self.value_network.in_keys, strict=False).detach())
+        pred_value = td.get(self.tensor_keys.state_action_value).squeeze(-1)
+        next_td = self._target_actor_critic(step_mdp(tensordict, keep_other=False))
+        target_value = self.value_estimator.value_estimate(
+            tensordict, next_value=next_td.get(self.tensor_keys.state_action_value)
+        ).squeeze(-1)
+        loss = distance_loss(pred_value, target_value, loss_function=self.loss_function)
+        td_error = (pred_value - target_value).pow(2).detach()
+        tensordict.set(self.tensor_keys.priority, td_error, inplace=True)
+        with torch.no_grad():
+            metadata = {
+                "td_error": td_error,
+                "pred_value": pred_value,
+                "target_value": target_value,
+                "target_value_max": target_value.max(),
+                "pred_value_max": pred_value.max(),
+            }
+        return self._reduce_loss(loss, tensordict, weights=weights), metadata
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         td = tensordict.select(
             *self.actor_in_keys, *self.value_exclusive_keys, strict=False
         ).detach()
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            td = self.actor_network(td)
+        td = self._actor(td)
         action = td.get(self.actor_network.out_keys[0])
-        with self._cached_detached_value_params.to_module(
-            self.value_network, preserve_module_state=False
-        ):
-            td = self.value_network(td)
+        td = self._detached_critic(td)
         penalty = (action / self.max_action).pow(2).mean()
         loss = -td.get(self.tensor_keys.state_action_value).mean() + self.action_l2 * penalty
         return loss, {"action_penalty": penalty.detach()}
+
+
+def bind_params(module: nn.Module, params: TensorDictBase, *, trained: bool) -> nn.Module:
+    """``module`` holding exactly the tensors of ``params`` (TorchRL's functional layout): the
+    module itself where it already holds them, else a copy of it with them swapped in for good
+    (``trained=False``: a copy whose parameters never require grad, e.g. the targets). In-place
+    changes of those tensors (Adam, ``SoftUpdate``, the normaliser updates, a loaded state dict)
+    are seen by the bound module."""
+    own = TensorDict.from_module(module)
+    if set(params.keys(True, True)) == set(own.keys(True, True)) and all(
+        _same_tensor(own.get(key), value) for key, value in params.items(True, True)
+    ):
+        return module
+    bound = copy.deepcopy(module)
+    params.to_module(bound)  # no context manager: the swap stays
+    if not trained:
+        bound.requires_grad_(False)
+    elif any(_trained(p) and p is not params.get(k) for k, p in TensorDict.from_module(bound).items(True, True)):
+        raise RuntimeError(f"bind_params: {type(module).__name__} did not take the trained parameters.")
+    return bound
+
+
+def _trained(tensor: torch.Tensor) -> bool:
+    return isinstance(tensor, nn.Parameter) and tensor.requires_grad
+
+
+def _same_tensor(held: torch.Tensor, wanted: torch.Tensor) -> bool:
+    """A trained parameter must be the very object (the optimiser's); a buffer or a detached
+    tensor may be another view of the same memory."""
+    if held is wanted or _trained(held) or _trained(wanted):
+        return held is wanted
+    return (held.data_ptr(), held.shape, held.stride(), held.dtype) == (
+        wanted.data_ptr(), wanted.shape, wanted.stride(), wanted.dtype
+    )
 
 
 def make_loss(cfg: DictConfig, actor, critic, max_action: float):

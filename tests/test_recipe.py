@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT / "recipes"))
 import agent as recipe_agent  # noqa: E402  (recipes/agent.py)
 import checkpoints  # noqa: E402  (recipes/checkpoints.py)
 import utils  # noqa: E402  (recipes/utils.py)
+from torchrl.objectives import DDPGLoss  # noqa: E402
 
 # a short schedule: 3 cycles of 2 episodes and 5 updates per epoch, 2 test episodes
 TINY = ["cycles=3", "batches=5", "eval_episodes=2", "buffer_size=5000"]
@@ -479,6 +480,75 @@ def test_targets_share_the_normaliser_statistics_and_soft_update_the_weights(age
         weight.add_(1.0)
     updater.step()
     torch.testing.assert_close(target, 0.95 * before + 0.05 * weight)
+
+
+def _functional_losses(loss, batch):
+    """DDPG's two losses the way ``DDPGLoss`` computes them, swapping the parameters into the
+    networks on each call: its own ``loss_value``, and its ``loss_actor`` steps plus the
+    baselines' action penalty (the reference for the bound networks of ``HERDDPGLoss``)."""
+    value, info = DDPGLoss.loss_value(loss, batch)
+    td = batch.select(*loss.actor_in_keys, *loss.value_exclusive_keys, strict=False).detach()
+    with loss.actor_network_params.to_module(loss.actor_network):
+        td = loss.actor_network(td)
+    with loss._cached_detached_value_params.to_module(loss.value_network):
+        td = loss.value_network(td)
+    penalty = td["action"].pow(2).mean()  # max_u = 1
+    return value, -td["state_action_value"].mean() + penalty, info
+
+
+def _assert_bound_equals_functional(loss, batch):
+    params = [p for p in loss.parameters() if p.requires_grad]
+    results = []
+    for compute in (_functional_losses, lambda loss, b: (*_bound_losses(loss, b),)):
+        value, actor_loss, info = compute(loss, batch.clone())
+        grads = torch.autograd.grad(value + actor_loss, params, allow_unused=True)
+        results.append((value, actor_loss, info["td_error"], info["target_value"], grads))
+    (v0, a0, td0, t0, g0), (v1, a1, td1, t1, g1) = results
+    for fixed in (loss._target_actor_critic, loss._detached_critic):  # no graph, no grads
+        assert not any(p.requires_grad for p in fixed.parameters())
+    assert torch.equal(v0, v1) and torch.equal(a0, a1)
+    assert torch.equal(td0, td1) and torch.equal(t0, t1)
+    assert all((x is None and y is None) or torch.equal(x, y) for x, y in zip(g0, g1, strict=True))
+
+
+def _bound_losses(loss, batch):
+    value, info = loss.loss_value(batch)
+    actor_loss, _ = loss.loss_actor(batch)
+    return value, actor_loss, info
+
+
+def test_the_bound_networks_compute_ddpglosss_own_losses_bit_for_bit(agent):
+    """HERDDPGLoss runs its networks bound to their parameters for good; TorchRL's DDPGLoss
+    swaps them in per call. Same losses, TD errors, targets and gradients, bit for bit: on a
+    fresh loss, after an optimiser step, a soft update and a normaliser update (in-place
+    changes the bound networks must see), and after loading another loss's state dict."""
+    cfg, actor, critic, normalizers, loss, updater, batch = agent
+    batch = batch.clone()
+    batch["next", "reward"] = -(torch.arange(batch.numel()) % 3 == 0).float().unsqueeze(-1)
+    _assert_bound_equals_functional(loss, batch)
+
+    optimizer = recipe_agent.make_optimizers(cfg, actor, critic)
+    out = loss(batch.clone())
+    (out["loss_actor"] + out["loss_value"]).backward()
+    optimizer.step()
+    updater.step()
+    normalizers[0].update(batch["observation"] * 2.5 - 0.7)
+    normalizers[1].update(batch["desired_goal"] + 0.3)
+    _assert_bound_equals_functional(loss, batch)
+
+    env = utils.env_maker(cfg.env)()
+    other = recipe_agent.make_loss(cfg, *recipe_agent.make_agent(cfg, env, "cpu")[:2], 1.0)[0]
+    env.close()
+    with torch.no_grad():
+        for p in other.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    before = loss.loss_value(batch.clone())[0]
+    loss.load_state_dict(other.state_dict())
+    assert not torch.equal(loss.loss_value(batch.clone())[0], before)  # the load is seen
+    _assert_bound_equals_functional(loss, batch)
+    torch.testing.assert_close(
+        loss.loss_value(batch.clone())[0], other.loss_value(batch.clone())[0], rtol=0, atol=0
+    )
 
 
 def test_exploration_adds_noise_then_random_actions():
