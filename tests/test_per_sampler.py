@@ -1,8 +1,11 @@
 """HER + PER details with hand-computed numbers: the default constants, eps and dtype, small
 priorities, the redraw of a draw that lands on a zero-priority slot, p_min after a
-trajectory leaves the tree, and the deprecated name's warning."""
+trajectory leaves the tree, checkpoints loaded into trees of the other dtype or refused for
+another capacity, and the deprecated name's warning."""
 
 from __future__ import annotations
+
+import re
 
 import pytest
 import torch
@@ -174,3 +177,60 @@ def test_the_old_name_warns_at_the_callers_line_with_the_new_name(reward_fn):
         "removed in a later release."
     )
     assert record[0].filename == __file__
+
+
+@pytest.mark.parametrize("how", ["dumps", "state_dict"])
+def test_a_checkpoint_loads_into_trees_of_the_other_dtype(make_frames, reward_fn, how, tmp_path):
+    """α = 1, β = 0.5, eps = 0, capacity 8, episodes 0 (slots 0-3) and 1 (slots 4-7). A float32
+    checkpoint with |δ| = 4 and 1 loads into float64 trees as 4 and 1 (weights (4 / 1)^-0.5 =
+    0.5 and 1), which then keep a float64 |δ| = 1/3 exactly; that float64 checkpoint loads
+    back into float32 trees as the float32 1/3, 0.3333333432674408 (TorchRL's C++ trees take
+    no other dtype), and the max priority 4 comes along: a new episode enters at 4."""
+
+    def make(dtype):
+        return HindsightPERSampler(
+            reward_fn, max_capacity=8, alpha=1.0, beta=0.5, eps=0.0, dtype=dtype
+        )
+
+    def restore(rb, dtype, seed):
+        copy = _rb(make(dtype), 8, seed=seed)
+        if how == "dumps":
+            rb.dumps(tmp_path / str(seed))
+            copy.loads(tmp_path / str(seed))
+        else:
+            copy.load_state_dict(rb.state_dict())
+        return copy
+
+    rb = _rb(make(torch.float32), 8)
+    rb.extend(make_frames([[4, 4]]))
+    rb.update_priority(torch.arange(8), torch.tensor([4.0] * 4 + [1.0] * 4))
+    wide = restore(rb, torch.float64, seed=1)
+    assert _tree(wide, 8) == [4.0] * 4 + [1.0] * 4
+    assert wide.sampler._min_tree.query(0, 8) == 1.0
+    batch = wide.sample(256)
+    assert set(batch["index"].tolist()) == set(range(8))
+    expected = torch.where(batch["index"] < 4, 0.5, 1.0).double()  # the trees' dtype
+    torch.testing.assert_close(batch["priority_weight"], expected)
+    wide.update_priority(torch.arange(4), torch.tensor([1 / 3] * 4, dtype=torch.float64))
+    assert _tree(wide, 8) == [1 / 3] * 4 + [1.0] * 4
+    narrow = restore(wide, torch.float32, seed=2)
+    assert _tree(narrow, 8) == [0.3333333432674408] * 4 + [1.0] * 4
+    assert narrow.sampler._min_tree.query(0, 8) == 0.3333333432674408
+    narrow.extend(make_frames([[4]], first_id=2))  # episode 2 over episode 0's slots 0-3
+    assert _tree(narrow, 8) == [4.0] * 4 + [1.0] * 4
+
+
+def test_a_state_dict_of_another_capacity_is_refused_naming_both(make_frames, reward_fn):
+    """As ``loads`` does: the C++ trees do not check their bounds, so a capacity-12 sampler
+    holding capacity-8 trees would write its slots 8-11 past their end. The refused sampler
+    keeps its own trees (episodes 0 and 1, |δ| = 2, α = 1, eps = 0: p = 2 in slots 0-7)."""
+    small = _rb(HindsightPERSampler(reward_fn, max_capacity=8), 8)
+    small.extend(make_frames([[4, 4]]))
+    sampler = HindsightPERSampler(reward_fn, max_capacity=12, alpha=1.0, eps=0.0)
+    rb = _rb(sampler, 12)
+    rb.extend(make_frames([[4, 4]]))
+    rb.update_priority(torch.arange(8), torch.full((8,), 2.0))
+    message = "Cannot load the trees of a capacity-8 sampler into a capacity-12 one."
+    with pytest.raises(RuntimeError, match=re.escape(message)):
+        sampler.load_state_dict(small.sampler.state_dict())
+    assert _tree(rb, 12) == [2.0] * 8 + [0.0] * 4

@@ -189,7 +189,25 @@ class HindsightPERSampler(_Hindsight, PrioritizedSampler):
         return {**PrioritizedSampler.state_dict(self), **self._hindsight_state()}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        # TorchRL takes the checkpoint's trees as they are: of another capacity, the next writes
+        # would go past their end (the C++ trees do not check their bounds); of another dtype,
+        # sample and update_priority (which cast to this sampler's) would fail. As in loads.
+        capacity = getattr(state_dict["_sum_tree"], "size", self._max_capacity)
+        if capacity != self._max_capacity:
+            raise RuntimeError(
+                f"Cannot load the trees of a capacity-{capacity} sampler into a "
+                f"capacity-{self._max_capacity} one."
+            )
         PrioritizedSampler.load_state_dict(self, state_dict)
+        probe = torch.zeros(2, dtype=torch.long, device=self.device)  # one index reads a float
+        if torch.as_tensor(self._sum_tree[probe]).dtype != self.dtype:
+            every = torch.arange(self._max_capacity, device=self.device)
+            sums = torch.as_tensor(self._sum_tree[every], dtype=torch.float64).to(self.dtype)
+            mins = torch.as_tensor(self._min_tree[every], dtype=torch.float64).to(self.dtype)
+            max_priority = self._max_priority
+            self._init()  # new trees in this sampler's dtype
+            self._sum_tree[every], self._min_tree[every] = sums, mins
+            self._max_priority = max_priority
         self._load_hindsight_state(state_dict)
 
     def dumps(self, path) -> None:
