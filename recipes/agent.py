@@ -326,7 +326,12 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
 
     def _target_params(self) -> TensorDictBase:
         return TensorDict(  # the layout of DDPGLoss._cached_target_params, not cached
-            {"module": {"0": self.target_actor_network_params, "1": self.target_value_network_params}},
+            {
+                "module": {
+                    "0": self.target_actor_network_params,
+                    "1": self.target_value_network_params,
+                }
+            },
             batch_size=self.target_actor_network_params.batch_size,
         )
 
@@ -392,8 +397,12 @@ def bind_params(module: nn.Module, params: TensorDictBase, *, trained: bool) -> 
     params.to_module(bound)  # no context manager: the swap stays
     if not trained:
         bound.requires_grad_(False)
-    elif any(_trained(p) and p is not params.get(k) for k, p in TensorDict.from_module(bound).items(True, True)):
-        raise RuntimeError(f"bind_params: {type(module).__name__} did not take the trained parameters.")
+        return bound
+    held = TensorDict.from_module(bound)
+    if any(_trained(p) and held.get(key) is not p for key, p in params.items(True, True)):
+        raise RuntimeError(  # the optimiser's parameters must be the ones that get the grads
+            f"bind_params: a copy of {type(module).__name__} did not take the trained parameters."
+        )
     return bound
 
 
@@ -407,7 +416,10 @@ def _same_tensor(held: torch.Tensor, wanted: torch.Tensor) -> bool:
     if held is wanted or _trained(held) or _trained(wanted):
         return held is wanted
     return (held.data_ptr(), held.shape, held.stride(), held.dtype) == (
-        wanted.data_ptr(), wanted.shape, wanted.stride(), wanted.dtype
+        wanted.data_ptr(),
+        wanted.shape,
+        wanted.stride(),
+        wanted.dtype,
     )
 
 

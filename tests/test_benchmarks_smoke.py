@@ -191,3 +191,13 @@ def test_algo_speed_quick_writes_its_schema(tmp_path):
         assert len(record["rounds"]) == 1
     assert report["targets"][0]["name"] == "sac_s_per_epoch_vs_ddpg"
     assert report["targets"][0]["status"] in {"PASS", "MISS"}
+
+
+def test_update_paths_quick_writes_its_schema(tmp_path):
+    """The three update paths (bound networks, DDPGLoss's swaps, bare PyTorch) each time a
+    positive ms per update at the quick size."""
+    run_quick(SCRIPT.parent / "update_paths.py", tmp_path, timeout=600)
+    report = json.loads((tmp_path / "update_paths.json").read_text())
+    assert report["meta"]["versions"]["torchrl"] and report["schedule"]["updates"] == 2
+    (medians,) = report["ms_per_update"].values()
+    assert set(medians) == {"bound", "swapping", "bare"} and min(medians.values()) > 0

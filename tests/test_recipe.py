@@ -730,3 +730,22 @@ def test_energy_td_correlation_is_logged_on_request(tmp_path):
     assert again["trajectories"] == 12  # 2 epochs x 3 cycles x 2 episodes, all in the buffer
     assert logged[-1][1] == pytest.approx(again["pearson_r"], abs=1e-6)
     assert logged[0][1] != logged[-1][1]
+
+
+def test_bind_params_of_a_module_holding_other_tensors_trains_the_given_parameters(agent):
+    """A module that does not hold ``params`` (here a copy of the actor, as after moving the loss
+    alone) is bound through a copy: its gradients reach the given parameters, the optimiser's,
+    and the module it was copied from is left as it was."""
+    import copy
+
+    _, actor, *_, loss, _, batch = agent
+    stranger = copy.deepcopy(actor)
+    bound = recipe_agent.bind_params(stranger, loss.actor_network_params, trained=True)
+    assert bound is not stranger
+    bound(batch.select("observation", "desired_goal").clone())["action"].sum().backward()
+    trained = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
+    assert trained and all(p.grad is not None and p.grad.abs().sum() > 0 for p in trained)
+    assert all(p.grad is None for p in stranger.parameters())
+    fixed = recipe_agent.bind_params(stranger, loss.target_actor_network_params, trained=False)
+    assert not any(p.requires_grad for p in fixed.parameters())
+    assert recipe_agent.bind_params(actor, loss.actor_network_params, trained=True) is actor
