@@ -296,8 +296,8 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
 
     ``loss_value`` and ``loss_actor`` run the same steps as ``DDPGLoss``'s on networks bound to
     their parameters for good (:func:`bind_params`) instead of swapping the parameters in and
-    out on every call (0.8 ms of a 14 ms update here); ``tests/test_recipe.py`` checks them
-    against ``DDPGLoss``'s own, bit for bit.
+    out on every call (1.0 of 19.7 ms an update at 1 thread here: ``update_paths.py``);
+    ``tests/test_recipe.py`` checks them against ``DDPGLoss``'s own, bit for bit.
 
     Output keys: those of ``DDPGLoss`` plus ``action_penalty`` (the penalty before its
     factor; no ``loss_`` prefix: summing every ``loss_*`` key, TorchRL's idiom, counts it once).
