@@ -313,7 +313,9 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
 
     def _bind(self) -> None:
         """The four networks an update runs, each holding its parameters (not submodules: the
-        state dict stays ``DDPGLoss``'s). Redone after ``to()`` and ``load_state_dict``."""
+        state dict stays ``DDPGLoss``'s). Redone after ``to()`` and ``load_state_dict``; moving
+        the loss alone leaves the actor and critic modules (the collectors' policy, the
+        normalisers' updates) behind, as with ``DDPGLoss``: build the networks on the device."""
         bound = self.__dict__
         bound["_actor"] = bind_params(self.actor_network, self.actor_network_params, trained=True)
         bound["_critic"] = bind_params(self.value_network, self.value_network_params, trained=True)
@@ -393,6 +395,18 @@ def bind_params(module: nn.Module, params: TensorDictBase, *, trained: bool) -> 
         _same_tensor(own.get(key), value) for key, value in params.items(True, True)
     ):
         return module
+    unregistered = [
+        f"{name}.{key}" if name else key
+        for name, sub in module.named_modules()
+        for key, value in vars(sub).items()
+        if isinstance(value, (nn.Module, torch.Tensor)) and not key.startswith("_")
+    ]
+    if unregistered:  # a copy would freeze them (e.g. a ReadNormalizer's statistics)
+        raise ValueError(
+            f"bind_params: {type(module).__name__} holds {unregistered} outside its parameters "
+            "and buffers; a bound copy would not see their updates. Register them, or build "
+            "the critic with own_stats=True."
+        )
     bound = copy.deepcopy(module)
     params.to_module(bound)  # no context manager: the swap stays
     if not trained:

@@ -525,6 +525,7 @@ def test_the_bound_networks_compute_ddpglosss_own_losses_bit_for_bit(agent):
     cfg, actor, critic, normalizers, loss, updater, batch = agent
     batch = batch.clone()
     batch["next", "reward"] = -(torch.arange(batch.numel()) % 3 == 0).float().unsqueeze(-1)
+    assert loss._actor is actor and loss._critic is critic  # the trained modules themselves
     _assert_bound_equals_functional(loss, batch)
 
     optimizer = recipe_agent.make_optimizers(cfg, actor, critic)
@@ -548,6 +549,11 @@ def test_the_bound_networks_compute_ddpglosss_own_losses_bit_for_bit(agent):
     _assert_bound_equals_functional(loss, batch)
     torch.testing.assert_close(
         loss.loss_value(batch.clone())[0], other.loss_value(batch.clone())[0], rtol=0, atol=0
+    )
+    assert loss._actor is actor and loss._critic is critic
+    loss.double()  # new tensors in the loss: the networks are bound again, to them
+    _assert_bound_equals_functional(
+        loss, batch.apply(lambda x: x.double() if x.is_floating_point() else x)
     )
 
 
@@ -749,3 +755,14 @@ def test_bind_params_of_a_module_holding_other_tensors_trains_the_given_paramete
     fixed = recipe_agent.bind_params(stranger, loss.target_actor_network_params, trained=False)
     assert not any(p.requires_grad for p in fixed.parameters())
     assert recipe_agent.bind_params(actor, loss.actor_network_params, trained=True) is actor
+
+
+def test_a_critic_reading_anothers_normalisers_is_refused_by_the_ddpg_loss():
+    """A critic built with ``own_stats=False`` reads the actor's normalisers through an
+    unregistered attribute; a bound copy would freeze them, so HERDDPGLoss refuses it."""
+    cfg = compose("env=fetch_reach")
+    env = utils.env_maker(cfg.env)()
+    actor, critic, _, _ = recipe_agent.make_agent(cfg, env, torch.device("cpu"), own_stats=False)
+    env.close()
+    with pytest.raises(ValueError, match=r"outside its parameters and buffers.*own_stats=True"):
+        recipe_agent.make_loss(cfg, actor, critic, 1.0)

@@ -25,6 +25,11 @@ from torchrl_ebp.trajectories import WriteResult
 __all__ = ["HindsightPERSampler", "HERPrioritizedSampler"]
 
 
+def _tree_device(tree) -> torch.device:
+    """The device of a TorchRL sum/min tree (the CPU trees have no ``device`` attribute)."""
+    return torch.device(getattr(tree, "device", "cpu"))
+
+
 class HindsightPERSampler(_Hindsight, PrioritizedSampler):
     """HER + PER: TD-error priorities per transition in TorchRL's sum tree, then HER relabel.
 
@@ -199,14 +204,16 @@ class HindsightPERSampler(_Hindsight, PrioritizedSampler):
                 f"capacity-{self._max_capacity} one."
             )
         PrioritizedSampler.load_state_dict(self, state_dict)
-        probe = torch.zeros(2, dtype=torch.long, device=self.device)  # one index reads a float
-        if torch.as_tensor(self._sum_tree[probe]).dtype != self.dtype:
-            every = torch.arange(self._max_capacity, device=self.device)
-            sums = torch.as_tensor(self._sum_tree[every], dtype=torch.float64).to(self.dtype)
-            mins = torch.as_tensor(self._min_tree[every], dtype=torch.float64).to(self.dtype)
+        # a tree is indexed on its own device (the C++ trees read the index's memory directly)
+        every = torch.arange(self._max_capacity, device=_tree_device(self._sum_tree))
+        if torch.as_tensor(self._sum_tree[every[:2]]).dtype != self.dtype:
+            sums = torch.as_tensor(self._sum_tree[every], dtype=torch.float64).cpu()
+            mins = torch.as_tensor(self._min_tree[every], dtype=torch.float64).cpu()
             max_priority = self._max_priority
             self._init()  # new trees in this sampler's dtype
-            self._sum_tree[every], self._min_tree[every] = sums, mins
+            every = every.to(_tree_device(self._sum_tree))
+            self._sum_tree[every] = sums.to(every.device, self.dtype)
+            self._min_tree[every] = mins.to(every.device, self.dtype)
             self._max_priority = max_priority
         self._load_hindsight_state(state_dict)
 
