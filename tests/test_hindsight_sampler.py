@@ -1,5 +1,5 @@
 """The shared hindsight base (``hindsight.py``) and ``EnergyPrioritizedSampler``: what the
-mutation run of the samplers left untested (``/work/logs/survivors/hindsight_sampler_judged.md``).
+mutation run of the samplers left untested (``docs/mutation_samplers.md``).
 
 Priorities, draws at the edges of ``[0, 1)``, the last record row of the draw table, custom
 data keys, the relabel hook's guard after a failed sample, and the error texts' names of the
