@@ -36,8 +36,8 @@ logger:
 seed: 1
 device: auto
 threads: 1
-run_dir: /work/main/runs/sac/fetch_push/ebp/seed1
-resume: null
+run_dir: runs/sac/fetch_push/ebp/seed1
+resume: runs/sac/fetch_push/ebp/seed1
 epochs: 40
 cycles: 50
 episodes_per_cycle: 2
@@ -45,6 +45,7 @@ batches: 40
 eval_episodes: 10
 batch_size: 256
 buffer_size: 1000000
+buffer_device: cpu
 collector:
   num_workers: 1
   backend: local
