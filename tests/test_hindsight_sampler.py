@@ -141,6 +141,15 @@ def _last_rows_buffer(make_frames, sampler, energies):
     return rb
 
 
+def _assert_last_two_rows_drawn(traj, weights):
+    """Only trajectories 5000 and 5001 are drawn, in proportion to ``weights`` (χ² test)."""
+    assert set(traj.tolist()) == {5000, 5001}
+    stat, critical = chi2(
+        torch.stack([(traj == 5000).sum(), (traj == 5001).sum()]), torch.tensor(weights)
+    )
+    assert stat < critical, (stat, critical)
+
+
 def test_the_last_record_row_gets_its_share_of_the_mass(make_frames, reward_fn):
     """Energies 1 and 3 in the last two rows: P = 1/4 and 3/4 (the total is the whole cumulative
     mass, 4, not the mass before the last row, 1), and no zero-energy warning."""
@@ -148,11 +157,7 @@ def test_the_last_record_row_gets_its_share_of_the_mass(make_frames, reward_fn):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         traj = _traj(rb.sample(20_000))
-    assert set(traj.tolist()) == {5000, 5001}
-    stat, critical = chi2(
-        torch.stack([(traj == 5000).sum(), (traj == 5001).sum()]), torch.tensor([1.0, 3.0])
-    )
-    assert stat < critical, (stat, critical)
+    _assert_last_two_rows_drawn(traj, (1.0, 3.0))
 
 
 def test_the_uniform_fallback_reaches_the_last_record_row(make_frames, reward_fn):
@@ -160,11 +165,7 @@ def test_the_uniform_fallback_reaches_the_last_record_row(make_frames, reward_fn
     rb = _last_rows_buffer(make_frames, EnergyPrioritizedSampler(reward_fn), (0.0, 0.0))
     with pytest.warns(RuntimeWarning, match="zero energy"):
         traj = _traj(rb.sample(20_000))
-    assert set(traj.tolist()) == {5000, 5001}
-    stat, critical = chi2(
-        torch.stack([(traj == 5000).sum(), (traj == 5001).sum()]), torch.tensor([1.0, 1.0])
-    )
-    assert stat < critical, (stat, critical)
+    _assert_last_two_rows_drawn(traj, (1.0, 1.0))
 
 
 # ---- keys --------------------------------------------------------------------------------------
