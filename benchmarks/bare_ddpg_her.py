@@ -5,7 +5,9 @@ and one polyak update; HER ``future`` with ratio 0.8; 3×256 ReLU actor and crit
 target, the action L2 penalty, Adam, polyak 0.95.
 
 The envs are gymnasium's; ``num_envs > 1`` steps the episodes of a cycle together in one
-``SyncVectorEnv`` (one policy call a step), as the recipe's batched collection does.
+vector env (one policy call a step): ``vector="sync"`` (``SyncVectorEnv``, as the recipe's
+batched collection) or ``"async"`` (``AsyncVectorEnv``: one process per env, as the recipe's
+``collector.num_workers``).
 
 Details: docs/benchmarks.md (The learning loop).
 """
@@ -65,6 +67,22 @@ class Normalizer:
         return ((x - self.mean) / self.std).clamp(-self.clip_range, self.clip_range)
 
 
+def _vector_envs(env_id: str, num_envs: int, vector: str, episodes: int, eval_episodes: int):
+    """Training and test vector envs: ``num_envs`` envs each (``sync``: the test envs step all
+    ``eval_episodes`` together, one process; ``async``: ``num_envs`` processes each)."""
+    kinds = {"sync": gymnasium.vector.SyncVectorEnv, "async": gymnasium.vector.AsyncVectorEnv}
+    if vector not in kinds:
+        raise ValueError(f"vector={vector!r}: expected one of {sorted(kinds)}.")
+    if vector == "async" and (episodes % num_envs or eval_episodes % num_envs):
+        raise ValueError(
+            f"vector='async': episodes={episodes} and eval_episodes={eval_episodes} must be "
+            f"multiples of num_envs={num_envs}."
+        )
+    make = [lambda: gymnasium.make(env_id)]
+    eval_envs = num_envs if vector == "async" else (eval_episodes if num_envs > 1 else 1)
+    return kinds[vector](make * num_envs), kinds[vector](make * eval_envs)
+
+
 class BareDDPGHER:
     """One learner and its envs; :meth:`cycle`, :meth:`test` and :meth:`checkpoint` are
     timed by the caller (``self.times`` gets collect/sample/update seconds per cycle)."""
@@ -81,6 +99,7 @@ class BareDDPGHER:
         gamma: float,
         horizon: int,
         num_envs: int = 1,
+        vector: str = "sync",
         eval_episodes: int = 10,
         noise_eps=0.2,
         random_eps=0.3,
@@ -94,10 +113,7 @@ class BareDDPGHER:
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.num_envs = num_envs
-        self.envs = gymnasium.vector.SyncVectorEnv([lambda: gymnasium.make(env_id)] * num_envs)
-        self.eval_envs = gymnasium.vector.SyncVectorEnv(
-            [lambda: gymnasium.make(env_id)] * (eval_episodes if num_envs > 1 else 1)
-        )
+        self.envs, self.eval_envs = _vector_envs(env_id, num_envs, vector, episodes, eval_episodes)
         space = self.envs.single_observation_space
         self.O, self.G = space["observation"].shape[0], space["desired_goal"].shape[0]
         self.A = self.envs.single_action_space.shape[0]

@@ -41,6 +41,7 @@ FULL = dict(
     warmup=1,
     eval_episodes=10,
     threads="auto",
+    workers=1,
 )
 QUICK = dict(
     env="fetch_reach",
@@ -53,6 +54,7 @@ QUICK = dict(
     warmup=0,
     eval_episodes=1,
     threads=1,
+    workers=1,
 )
 
 
@@ -62,23 +64,45 @@ QUICK = dict(
 
 
 def recipe_config(sampler: str, sched: dict, seed: int):
-    """The recipe's Hydra config (recipes/config) with the benchmark's schedule as overrides."""
+    """The recipe's Hydra config (recipes/config) with the benchmark's schedule as overrides.
+
+    ``sched`` counts episodes per cycle and test episodes in all; with ``workers`` > 1 they are
+    split over the workers (``collector.num_workers``) and ``collector.utd_ratio`` keeps
+    ``batches`` updates per cycle: the one-worker schedule, collected by parallel processes.
+    """
+    workers = sched["workers"]
+    for key in ("episodes_per_cycle", "eval_episodes"):
+        if sched[key] % workers:
+            raise ValueError(f"{key}={sched[key]} must be a multiple of workers={workers}.")
     overrides = [
         f"env={sched['env']}",
         f"sampler={sampler}",
         f"seed={seed}",
         "device=cpu",
         f"threads={sched['threads']}",
-        "collector.num_workers=1",
+        f"collector.num_workers={workers}",
         f"epochs={sched['epochs']}",
         f"cycles={sched['cycles']}",
-        f"episodes_per_cycle={sched['episodes_per_cycle']}",
+        f"episodes_per_cycle={sched['episodes_per_cycle'] // workers}",
         f"batches={sched['batches']}",
         f"batch_size={sched['batch_size']}",
         f"buffer_size={sched['buffer_size']}",
-        f"eval_episodes={sched['eval_episodes']}",
+        f"eval_episodes={sched['eval_episodes'] // workers}",
     ]
-    return recipe.compose_config(*overrides)
+    cfg = recipe.compose_config(*overrides)
+    if workers > 1:
+        cfg.collector.utd_ratio = sched["batches"] / (sched["episodes_per_cycle"] * cfg.env.horizon)
+    return cfg
+
+
+def cycle_episodes(cfg) -> int:
+    """Training episodes per cycle, all workers together."""
+    return cfg.collector.num_workers * cfg.episodes_per_cycle
+
+
+def test_episodes(cfg) -> int:
+    """Test episodes per epoch, all workers together."""
+    return cfg.collector.num_workers * cfg.eval_episodes
 
 
 class RecipeArm:
@@ -123,7 +147,7 @@ class RecipeArm:
             self.collector,
             self.batches,
             seed=cfg.seed + self.env_steps,
-            episodes=cfg.episodes_per_cycle,
+            episodes=cycle_episodes(cfg),
             role="training",
             env_id=cfg.env.id,
         )
@@ -168,7 +192,7 @@ class RecipeArm:
             self.evaluator,
             self.test_batches,
             seed=cfg.seed + 10**9 + epoch,
-            episodes=cfg.eval_episodes,
+            episodes=test_episodes(cfg),
             role="test",
             env_id=cfg.env.id,
         )
@@ -197,19 +221,20 @@ class BareArm:
 
     name = "bare"
 
-    def __init__(self, cfg, seed: int, num_envs: int):
+    def __init__(self, cfg, seed: int, num_envs: int, vector: str = "sync"):
         self.cfg = cfg
         self.learner = BareDDPGHER(
             cfg.env.id,
             seed=seed,
-            episodes=cfg.episodes_per_cycle,
+            episodes=cycle_episodes(cfg),
             batches=recipe.updates_per_cycle(cfg),
             batch_size=cfg.batch_size,
             buffer_size=cfg.buffer_size,
             gamma=cfg.env.gamma,
             horizon=cfg.env.horizon,
             num_envs=num_envs,
-            eval_episodes=cfg.eval_episodes,
+            vector=vector,
+            eval_episodes=test_episodes(cfg),
         )
         self.times = self.learner.times
         self.run_dir = Path(tempfile.mkdtemp(prefix="training_overhead_bare_"))
@@ -221,9 +246,7 @@ class BareArm:
                 self.times[phase].pop()
             return
         self.times.setdefault("total", []).append(sum(self.times[p][-1] for p in PHASES))
-        self.times.setdefault("env_steps", []).append(
-            self.cfg.episodes_per_cycle * self.cfg.env.horizon
-        )
+        self.times.setdefault("env_steps", []).append(cycle_episodes(self.cfg) * self.cfg.env.horizon)
         self.times.setdefault("updates", []).append(self.learner.batches)
 
     def end_epoch(self, epoch: int) -> None:
@@ -254,7 +277,7 @@ class SB3Arm:
         env = gymnasium.make(cfg.env.id)
         action_dim = env.action_space.shape[0]
         max_u = float(env.action_space.high.max())
-        self.steps_per_cycle = cfg.episodes_per_cycle * cfg.env.horizon
+        self.steps_per_cycle = cycle_episodes(cfg) * cfg.env.horizon
         self.batches = recipe.updates_per_cycle(cfg)
         self.model = DDPG(
             "MultiInputPolicy",
@@ -265,7 +288,7 @@ class SB3Arm:
             batch_size=cfg.batch_size,
             tau=1.0 - cfg.optim.polyak,  # SB3 soft-updates after every gradient step
             gamma=cfg.env.gamma,
-            train_freq=(cfg.episodes_per_cycle, "episode"),
+            train_freq=(cycle_episodes(cfg), "episode"),
             gradient_steps=self.batches,
             action_noise=NormalActionNoise(
                 np.zeros(action_dim), cfg.exploration.noise_eps * max_u * np.ones(action_dim)

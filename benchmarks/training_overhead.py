@@ -5,12 +5,16 @@ Usage::
     .venv/bin/python benchmarks/training_overhead.py              # FetchPush, 1 epoch, 10 cycles
     .venv/bin/python benchmarks/training_overhead.py --cycles 20 --epochs 2
     .venv/bin/python benchmarks/training_overhead.py --quick --out /tmp/bench   # CI smoke size
+    .venv/bin/python benchmarks/training_overhead.py --workers 2  # the same schedule, 2 env processes
 
 The analog of the paper's Table 2 (training time relative to HER: EBP ~0.97-1.02x, PER 2-11x).
 
 Arms, all in one process on the same schedule, interleaved cycle by cycle: the recipe's learner
 (``uniform``, ``ebp``, ``per``; ``overhead_arms.py``), the bare-PyTorch DDPG+HER and SB3 DDPG +
-HER. The report (``overhead_report.py``) gives per-phase seconds per epoch, ratios and the
+HER. ``--workers N`` collects each cycle's episodes with N env processes: the recipe with
+``collector.num_workers=N`` (``MultiSyncCollector``) and ``collector.utd_ratio`` keeping the
+updates per cycle, the bare loop with an ``AsyncVectorEnv`` of N envs; SB3 keeps one env. The
+report (``overhead_report.py``) gives per-phase seconds per epoch, ratios and the
 targets (PASS / MISS, never asserted). Details: ``docs/benchmarks.md``.
 """
 
@@ -68,6 +72,13 @@ def parse_args(argv=None):
         help="torch threads of every arm: auto (every core, the "
         "recipe's default) or N; default auto (1 with --quick)",
     )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        help="env processes collecting each cycle (default 1): the recipe's "
+        "collector.num_workers, the bare arm's AsyncVectorEnv; results go to "
+        "training_overhead_workersN.json/.png for N > 1",
+    )
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument(
         "--out",
@@ -94,7 +105,8 @@ def main(argv=None) -> None:
     start = time.perf_counter()
     arms = [RecipeArm(name, sched, args.seed) for name in ARMS]
     sb3 = SB3Arm(arms[0].cfg, args.seed)
-    bare = BareArm(arms[0].cfg, args.seed, num_envs=1)
+    workers = sched["workers"]
+    bare = BareArm(arms[0].cfg, args.seed, workers, "async" if workers > 1 else "sync")
     everyone = [*arms, sb3, bare]
     try:
         for _ in range(sched["warmup"]):
@@ -118,10 +130,11 @@ def main(argv=None) -> None:
     report = build_report(args, sched, arms, sb3, load_before, time.perf_counter() - start)
     report["loop"] = loop_report(arms, sb3, bare, sched["epochs"])
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "training_overhead.json").write_text(json.dumps(report, indent=2) + "\n")
-    plot(report, args.out / "training_overhead.png")
+    name = "training_overhead" + (f"_workers{workers}" if workers > 1 else "")
+    (args.out / f"{name}.json").write_text(json.dumps(report, indent=2) + "\n")
+    plot(report, args.out / f"{name}.png")
     print_report(report)
-    print(f"\nwrote {args.out / 'training_overhead.json'}")
+    print(f"\nwrote {args.out / name}.json")
 
 
 if __name__ == "__main__":
