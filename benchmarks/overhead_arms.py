@@ -246,7 +246,9 @@ class BareArm:
                 self.times[phase].pop()
             return
         self.times.setdefault("total", []).append(sum(self.times[p][-1] for p in PHASES))
-        self.times.setdefault("env_steps", []).append(cycle_episodes(self.cfg) * self.cfg.env.horizon)
+        self.times.setdefault("env_steps", []).append(
+            cycle_episodes(self.cfg) * self.cfg.env.horizon
+        )
         self.times.setdefault("updates", []).append(self.learner.batches)
 
     def end_epoch(self, epoch: int) -> None:

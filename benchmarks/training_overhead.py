@@ -5,7 +5,7 @@ Usage::
     .venv/bin/python benchmarks/training_overhead.py              # FetchPush, 1 epoch, 10 cycles
     .venv/bin/python benchmarks/training_overhead.py --cycles 20 --epochs 2
     .venv/bin/python benchmarks/training_overhead.py --quick --out /tmp/bench   # CI smoke size
-    .venv/bin/python benchmarks/training_overhead.py --workers 2  # the same schedule, 2 env processes
+    .venv/bin/python benchmarks/training_overhead.py --workers 2   # 2 env processes
 
 The analog of the paper's Table 2 (training time relative to HER: EBP ~0.97-1.02x, PER 2-11x).
 
