@@ -66,43 +66,29 @@ QUICK = dict(
 def recipe_config(sampler: str, sched: dict, seed: int):
     """The recipe's Hydra config (recipes/config) with the benchmark's schedule as overrides.
 
-    ``sched`` counts episodes per cycle and test episodes in all; with ``workers`` > 1 they are
-    split over the workers (``collector.num_workers``) and ``collector.utd_ratio`` keeps
-    ``batches`` updates per cycle: the one-worker schedule, collected by parallel processes.
+    ``sched`` counts episodes per cycle, test episodes and updates in all; with ``workers`` > 1
+    the recipe splits them over its workers (``collector.split_cycle=true``): the one-worker
+    schedule, collected by parallel processes.
     """
-    workers = sched["workers"]
-    for key in ("episodes_per_cycle", "eval_episodes"):
-        if sched[key] % workers:
-            raise ValueError(f"{key}={sched[key]} must be a multiple of workers={workers}.")
     overrides = [
         f"env={sched['env']}",
         f"sampler={sampler}",
         f"seed={seed}",
         "device=cpu",
         f"threads={sched['threads']}",
-        f"collector.num_workers={workers}",
+        f"collector.num_workers={sched['workers']}",
+        "collector.split_cycle=true",
         f"epochs={sched['epochs']}",
         f"cycles={sched['cycles']}",
-        f"episodes_per_cycle={sched['episodes_per_cycle'] // workers}",
+        f"episodes_per_cycle={sched['episodes_per_cycle']}",
         f"batches={sched['batches']}",
         f"batch_size={sched['batch_size']}",
         f"buffer_size={sched['buffer_size']}",
-        f"eval_episodes={sched['eval_episodes'] // workers}",
+        f"eval_episodes={sched['eval_episodes']}",
     ]
     cfg = recipe.compose_config(*overrides)
-    if workers > 1:
-        cfg.collector.utd_ratio = sched["batches"] / (sched["episodes_per_cycle"] * cfg.env.horizon)
+    workers.check_collector_config(cfg)  # the split must be whole episodes per worker
     return cfg
-
-
-def cycle_episodes(cfg) -> int:
-    """Training episodes per cycle, all workers together."""
-    return cfg.collector.num_workers * cfg.episodes_per_cycle
-
-
-def test_episodes(cfg) -> int:
-    """Test episodes per epoch, all workers together."""
-    return cfg.collector.num_workers * cfg.eval_episodes
 
 
 class RecipeArm:
@@ -124,13 +110,17 @@ class RecipeArm:
         self.collector = workers.make_collector(
             cfg,
             exploration,
-            episodes=cfg.episodes_per_cycle,
+            episodes=recipe.worker_episodes(cfg, "episodes_per_cycle"),
             deterministic=False,
             device=self.device,
         )
         self.batches = iter(self.collector)
         self.evaluator = workers.make_collector(
-            cfg, self.actor, episodes=cfg.eval_episodes, deterministic=True, device=self.device
+            cfg,
+            self.actor,
+            episodes=recipe.worker_episodes(cfg, "eval_episodes"),
+            deterministic=True,
+            device=self.device,
         )
         self.test_batches = iter(self.evaluator)
         self.run_dir = Path(tempfile.mkdtemp(prefix=f"training_overhead_{sampler}_"))
@@ -147,7 +137,7 @@ class RecipeArm:
             self.collector,
             self.batches,
             seed=cfg.seed + self.env_steps,
-            episodes=cycle_episodes(cfg),
+            episodes=recipe.cycle_episodes(cfg),
             role="training",
             env_id=cfg.env.id,
         )
@@ -192,7 +182,7 @@ class RecipeArm:
             self.evaluator,
             self.test_batches,
             seed=cfg.seed + 10**9 + epoch,
-            episodes=test_episodes(cfg),
+            episodes=recipe.cycle_episodes(cfg, "eval_episodes"),
             role="test",
             env_id=cfg.env.id,
         )
@@ -226,7 +216,7 @@ class BareArm:
         self.learner = BareDDPGHER(
             cfg.env.id,
             seed=seed,
-            episodes=cycle_episodes(cfg),
+            episodes=recipe.cycle_episodes(cfg),
             batches=recipe.updates_per_cycle(cfg),
             batch_size=cfg.batch_size,
             buffer_size=cfg.buffer_size,
@@ -234,7 +224,7 @@ class BareArm:
             horizon=cfg.env.horizon,
             num_envs=num_envs,
             vector=vector,
-            eval_episodes=test_episodes(cfg),
+            eval_episodes=recipe.cycle_episodes(cfg, "eval_episodes"),
         )
         self.times = self.learner.times
         self.run_dir = Path(tempfile.mkdtemp(prefix="training_overhead_bare_"))
@@ -247,7 +237,7 @@ class BareArm:
             return
         self.times.setdefault("total", []).append(sum(self.times[p][-1] for p in PHASES))
         self.times.setdefault("env_steps", []).append(
-            cycle_episodes(self.cfg) * self.cfg.env.horizon
+            recipe.cycle_episodes(self.cfg) * self.cfg.env.horizon
         )
         self.times.setdefault("updates", []).append(self.learner.batches)
 
@@ -279,7 +269,7 @@ class SB3Arm:
         env = gymnasium.make(cfg.env.id)
         action_dim = env.action_space.shape[0]
         max_u = float(env.action_space.high.max())
-        self.steps_per_cycle = cycle_episodes(cfg) * cfg.env.horizon
+        self.steps_per_cycle = recipe.cycle_episodes(cfg) * cfg.env.horizon
         self.batches = recipe.updates_per_cycle(cfg)
         self.model = DDPG(
             "MultiInputPolicy",
@@ -290,7 +280,7 @@ class SB3Arm:
             batch_size=cfg.batch_size,
             tau=1.0 - cfg.optim.polyak,  # SB3 soft-updates after every gradient step
             gamma=cfg.env.gamma,
-            train_freq=(cycle_episodes(cfg), "episode"),
+            train_freq=(recipe.cycle_episodes(cfg), "episode"),
             gradient_steps=self.batches,
             action_noise=NormalActionNoise(
                 np.zeros(action_dim), cfg.exploration.noise_eps * max_u * np.ones(action_dim)

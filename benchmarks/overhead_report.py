@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 from machine import machine_info
-from overhead_arms import EPOCH_PHASES, PHASES, RecipeArm, cycle_episodes
+from overhead_arms import EPOCH_PHASES, PHASES, RecipeArm
+from utils import cycle_episodes
 
 
 def _rates(times: dict, work: str) -> dict:

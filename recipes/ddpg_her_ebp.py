@@ -9,7 +9,9 @@ A cycle writes ``episodes_per_cycle`` whole episodes per worker into the replay 
 updates the obs/goal normalisers from them, runs ``batches`` gradient updates per worker (or
 ``collector.utd_ratio`` per env step) on relabeled batches, then one polyak update of the
 targets. An epoch is ``cycles`` cycles, then ``eval_episodes`` deterministic episodes per
-worker (success = ``is_success`` at the last step), logging and a checkpoint. Workers are local
+worker (success = ``is_success`` at the last step), logging and a checkpoint; with
+``collector.split_cycle=true`` these counts are the cycle's and the epoch's totals, split over
+the workers. Workers are local
 processes or Ray actors (``workers.py``); the learner and the buffer stay in this process. The
 builders are in ``utils.py`` (env, buffer), ``learners.py`` (the algo: nets, loss, update
 rule; ``agent.py``, ``agent_td3.py``, ``agent_sac.py``) and ``checkpoints.py``;
@@ -30,6 +32,7 @@ from utils import (  # first: the quiet start and the MuJoCo check, before torch
     anneal_updates,
     check_config,
     check_env,
+    cycle_episodes,
     evaluation_scores,
     make_energy,
     make_env,
@@ -40,6 +43,7 @@ from utils import (  # first: the quiet start and the MuJoCo check, before torch
     resolve_threads,
     seed_everything,
     updates_per_cycle,
+    worker_episodes,
 )
 
 # isort: split
@@ -72,11 +76,10 @@ def epoch_metrics(cfg, progress, rb, learner, test, reward_fn) -> dict[str, floa
     share of test episodes that start solved), the epoch's training means, the buffer's
     trajectory energies, speeds and counters; every ``analysis.energy_td_every`` epochs the
     energy-TD correlation of the paper's Fig. 5."""
-    workers = cfg.collector.num_workers
     test_success, at_reset = evaluation_scores(test, reward_fn)
     means = progress.means()
     energy = rb.sampler.trajectory_energies(rb.storage)  # E_traj of the buffer
-    steps_per_cycle = workers * cfg.episodes_per_cycle * cfg.env.horizon
+    steps_per_cycle = cycle_episodes(cfg) * cfg.env.horizon
     metrics = {
         "test/success": test_success,
         "test/success_at_reset": at_reset,  # episodes that start solved
@@ -134,12 +137,16 @@ def main(cfg: DictConfig) -> None:
         collector = make_collector(
             cfg,
             exploration_policy,
-            episodes=cfg.episodes_per_cycle,
+            episodes=worker_episodes(cfg, "episodes_per_cycle"),
             deterministic=False,
             device=device,
         )
         evaluator = make_collector(
-            cfg, actor, episodes=cfg.eval_episodes, deterministic=True, device=device
+            cfg,
+            actor,
+            episodes=worker_episodes(cfg, "eval_episodes"),
+            deterministic=True,
+            device=device,
         )
     train_batches, test_batches = iter(collector), iter(evaluator)
 
@@ -149,7 +156,6 @@ def main(cfg: DictConfig) -> None:
         progress = load_checkpoint(run_dir, checkpoint, learner.loss_module, learner.optimizer, rb)
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)  # this run's (resumed: epochs)
     interrupt.install()
-    workers = cfg.collector.num_workers
     updates = updates_per_cycle(cfg)
 
     start = time.perf_counter() - progress.elapsed
@@ -166,11 +172,11 @@ def main(cfg: DictConfig) -> None:
                 # 1. collect whole episodes from every worker, number them, add their energy,
                 #    store them, update the normalisers
                 t0 = time.perf_counter()
-                episodes = collect(  # [workers * episodes_per_cycle * T]
+                episodes = collect(  # [episodes of all workers * T]
                     collector,
                     train_batches,
                     seed=cfg.seed + progress.env_steps,
-                    episodes=workers * cfg.episodes_per_cycle,
+                    episodes=cycle_episodes(cfg),
                     role="training",
                     env_id=cfg.env.id,
                 )
@@ -201,12 +207,12 @@ def main(cfg: DictConfig) -> None:
                 break
 
             # ---- end of epoch: test episodes, log, checkpoint
-            test = collect(  # [workers * eval_episodes * T]
+            test = collect(  # [test episodes of all workers * T]
                 evaluator,
                 test_batches,
                 # one seed an epoch: the workers' envs take the chain set_seed starts from it
                 seed=cfg.seed + 10**9 + progress.epoch,
-                episodes=workers * cfg.eval_episodes,
+                episodes=cycle_episodes(cfg, "eval_episodes"),
                 role="test",
                 env_id=cfg.env.id,
             )

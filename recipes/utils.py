@@ -321,23 +321,35 @@ def check_config(cfg: DictConfig) -> None:
     hidden = cfg.network.hidden
     if not (len(hidden) and all(_int_at_least(1)[0](width) for width in hidden)):
         raise ValueError(f"network.hidden={list(hidden)!r}: expected a list of ints >= 1.")
-    cycle = cfg.collector.num_workers * cfg.episodes_per_cycle * cfg.env.horizon
+    cycle = cycle_episodes(cfg) * cfg.env.horizon
     if cfg.buffer_size < cycle:
         raise ValueError(
             f"buffer_size={cfg.buffer_size}: smaller than one cycle's {cycle} frames "
-            f"(collector.num_workers × episodes_per_cycle × T = {cfg.collector.num_workers} × "
-            f"{cfg.episodes_per_cycle} × {cfg.env.horizon}); a cycle would overwrite itself."
+            f"({cycle_episodes(cfg)} episodes of the workers × T = {cfg.env.horizon}); a cycle "
+            "would overwrite itself."
         )
+
+
+def worker_episodes(cfg: DictConfig, key: str) -> int:
+    """Episodes each worker collects for ``key`` (``episodes_per_cycle``: a cycle's training
+    episodes, ``eval_episodes``: an epoch's test episodes): the key's value, or its share of the
+    workers with ``collector.split_cycle=true``."""
+    split = cfg.collector.split_cycle
+    return cfg[key] // cfg.collector.num_workers if split else cfg[key]
+
+
+def cycle_episodes(cfg: DictConfig, key: str = "episodes_per_cycle") -> int:
+    """Episodes of ``key`` that all workers together collect (see :func:`worker_episodes`)."""
+    return worker_episodes(cfg, key) * cfg.collector.num_workers
 
 
 def updates_per_cycle(cfg: DictConfig) -> int:
     """DDPG updates per cycle: ``batches`` per worker (each of the authors' workers ran 40 a
-    cycle, SPEC §4), or ``collector.utd_ratio`` × the cycle's env steps when that is set."""
-    workers = cfg.collector.num_workers
+    cycle, SPEC §4), ``batches`` in all with ``collector.split_cycle=true``, or
+    ``collector.utd_ratio`` × the cycle's env steps when that is set."""
     if cfg.collector.utd_ratio is None:
-        return cfg.batches * workers
-    steps = workers * cfg.episodes_per_cycle * cfg.env.horizon
-    return max(1, round(cfg.collector.utd_ratio * steps))
+        return cfg.batches * (1 if cfg.collector.split_cycle else cfg.collector.num_workers)
+    return max(1, round(cfg.collector.utd_ratio * cycle_episodes(cfg) * cfg.env.horizon))
 
 
 def anneal_updates(cfg: DictConfig) -> int:

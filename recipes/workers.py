@@ -49,9 +49,16 @@ def check_collector_config(cfg: DictConfig) -> None:
         raise ValueError(f"collector.num_workers={collector.num_workers!r}: expected an int >= 1.")
     if collector.backend not in BACKENDS:
         raise ValueError(f"collector.backend={collector.backend!r}: expected one of {BACKENDS}.")
-    for key in ("ray.spread", "collector.batch_episodes"):
+    for key in ("ray.spread", "collector.batch_episodes", "collector.split_cycle"):
         if not isinstance(OmegaConf.select(cfg, key), bool):
             raise ValueError(f"{key}={OmegaConf.select(cfg, key)!r}: expected true or false.")
+    for key in ("episodes_per_cycle", "eval_episodes"):
+        if collector.split_cycle and cfg[key] % collector.num_workers:
+            raise ValueError(
+                f"{key}={cfg[key]} with collector.split_cycle=true and collector.num_workers="
+                f"{collector.num_workers}: the workers split it, so it must be a multiple of "
+                "num_workers. Change either, or set collector.split_cycle=false (per worker)."
+            )
     ratio = collector.utd_ratio
     if ratio is not None and (isinstance(ratio, bool) or not ratio > 0):
         raise ValueError(

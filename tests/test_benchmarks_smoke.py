@@ -142,8 +142,8 @@ def test_training_overhead_quick_writes_its_schema(tmp_path):
 
 def test_training_overhead_workers_keep_the_one_worker_schedule():
     """--workers 2: the recipe's arms split the cycle's 6 episodes and 4 test episodes over 2
-    workers and keep 30 updates a cycle (utd_ratio 30 / 300 env steps); the bare arm and SB3
-    count the same totals. Sizes that do not split are refused, naming the key."""
+    workers and keep 30 updates a cycle; the bare arm and SB3 count the same totals. Sizes that
+    do not split are refused, naming the key."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import overhead_arms
     import utils as recipe
@@ -151,17 +151,15 @@ def test_training_overhead_workers_keep_the_one_worker_schedule():
     sched = dict(overhead_arms.QUICK, episodes_per_cycle=6, eval_episodes=4, batches=30)
     sched["workers"] = 2
     cfg = overhead_arms.recipe_config("ebp", sched, seed=3)
-    assert (cfg.collector.num_workers, cfg.episodes_per_cycle, cfg.eval_episodes) == (2, 3, 2)
+    assert cfg.collector.num_workers == 2 and cfg.collector.split_cycle is True
+    assert recipe.worker_episodes(cfg, "episodes_per_cycle") == 3
+    assert recipe.worker_episodes(cfg, "eval_episodes") == 2
     assert recipe.updates_per_cycle(cfg) == 30
-    assert overhead_arms.cycle_episodes(cfg) == 6 and overhead_arms.test_episodes(cfg) == 4
+    assert recipe.cycle_episodes(cfg) == 6 and recipe.cycle_episodes(cfg, "eval_episodes") == 4
     one = overhead_arms.recipe_config("ebp", dict(sched, workers=1), seed=3)
-    assert (one.collector.num_workers, one.episodes_per_cycle, one.collector.utd_ratio) == (
-        1,
-        6,
-        None,
-    )
+    assert recipe.worker_episodes(one, "episodes_per_cycle") == 6
     assert recipe.updates_per_cycle(one) == 30
-    with pytest.raises(ValueError, match="eval_episodes=5 must be a multiple of workers=2"):
+    with pytest.raises(ValueError, match="eval_episodes=5 with collector.split_cycle=true"):
         overhead_arms.recipe_config("ebp", dict(sched, eval_episodes=5), seed=3)
     import bare_ddpg_her
 

@@ -281,6 +281,50 @@ def test_updates_per_cycle_scales_with_workers_or_follows_utd_ratio():
     assert utils.updates_per_cycle(ratio) == 50  # 0.25 x 2 workers x 2 episodes x 50 steps
 
 
+def test_split_cycle_divides_the_cycle_and_the_epoch_among_the_workers():
+    """collector.split_cycle=true: 6 episodes, 9 test episodes and 30 updates a cycle / epoch in
+    all, whatever the number of workers (3 workers: 2 and 3 episodes each); false: per worker."""
+    split = compose(
+        "env=fetch_reach",
+        "collector.num_workers=3",
+        "collector.split_cycle=true",
+        "episodes_per_cycle=6",
+        "eval_episodes=9",
+        "batches=30",
+    )
+    assert utils.worker_episodes(split, "episodes_per_cycle") == 2
+    assert utils.worker_episodes(split, "eval_episodes") == 3
+    assert utils.cycle_episodes(split) == 6 and utils.cycle_episodes(split, "eval_episodes") == 9
+    assert utils.updates_per_cycle(split) == 30
+    split.collector.utd_ratio = 0.05  # per env step of the cycle's 6 x 50
+    assert utils.updates_per_cycle(split) == 15
+    per_worker = compose(
+        "env=fetch_reach", "collector.num_workers=3", "episodes_per_cycle=6", "batches=30"
+    )
+    assert utils.worker_episodes(per_worker, "episodes_per_cycle") == 6
+    assert utils.cycle_episodes(per_worker) == 18 and utils.updates_per_cycle(per_worker) == 90
+
+
+def test_split_cycle_runs_the_one_worker_schedule_on_two_workers(tmp_path):
+    """Two workers, split_cycle=true, 2 episodes and 4 updates a cycle: the logged env steps and
+    updates are the one-worker run's (3 cycles: 300 steps, 12 updates), the test episodes 2."""
+    run_dir = tmp_path / "split"
+    args = ["env=fetch_reach", "epochs=1", "cycles=3", "batches=4", "eval_episodes=2"]
+    out = run(
+        *args,
+        "buffer_size=5000",
+        "collector.num_workers=2",
+        "collector.split_cycle=true",
+        f"run_dir={run_dir}",
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert scalar(run_dir, "progress/env_steps") == [(300, 300.0)]
+    assert scalar(run_dir, "progress/updates") == [(300, 12.0)]
+    assert scalar(run_dir, "buffer/transitions") == [(300, 300.0)]
+    success = scalar(run_dir, "test/success")[0][1]
+    assert success in (0.0, 0.5, 1.0)  # the mean of 2 test episodes
+
+
 @pytest.mark.parametrize(
     "override, message",
     [
@@ -289,11 +333,26 @@ def test_updates_per_cycle_scales_with_workers_or_follows_utd_ratio():
         ("collector.utd_ratio=-1", "collector.utd_ratio=-1"),
         ("ray.spread=yes", "ray.spread='yes': expected true or false"),
         ("collector.batch_episodes=2", "collector.batch_episodes=2: expected true or false"),
+        ("collector.split_cycle=1", "collector.split_cycle=1: expected true or false"),
+        (
+            ["collector.split_cycle=true", "collector.num_workers=2", "episodes_per_cycle=3"],
+            "episodes_per_cycle=3 with collector.split_cycle=true and collector.num_workers=2",
+        ),
+        (
+            [
+                "collector.split_cycle=true",
+                "collector.num_workers=4",
+                "episodes_per_cycle=8",
+                "eval_episodes=10",
+            ],
+            "eval_episodes=10 with collector.split_cycle=true and collector.num_workers=4",
+        ),
     ],
 )
 def test_bad_collector_keys_name_the_key(override, message):
+    overrides = [override] if isinstance(override, str) else override
     with pytest.raises(ValueError, match=message.replace("(", r"\(")):
-        workers.check_collector_config(compose(override))
+        workers.check_collector_config(compose(*overrides))
 
 
 # ---- Ray end to end --------------------------------------------------------------------------

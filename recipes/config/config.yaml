@@ -35,6 +35,9 @@ collector:
   utd_ratio: null         # DDPG updates per env step; null: `batches` per cycle per worker (SPEC §4)
   batch_episodes: false   # true: each worker steps its batch's episodes together (one SerialEnv,
                           # one policy call a step for all); false: one env, episode after episode
+  split_cycle: false      # true: episodes_per_cycle, eval_episodes and batches are the cycle's (the
+                          # epoch's) totals, split over the workers: the one-worker schedule on
+                          # num_workers processes; false: per worker, as the authors' MPI workers
 
 ray:                      # collector.backend=ray only; the learner and buffer stay in this process
   address: null           # null: start a local Ray instance; auto: join `ray start --head` of this
