@@ -140,6 +140,7 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
 # did: a checkpoint without one is compared as if it had that value.
 ADDED_KEYS = {
     ("collector", "batch_episodes"): False,
+    ("collector", "split_cycle"): False,
     ("algo", "name"): "ddpg",
     ("buffer_device",): "cpu",
 }

@@ -232,21 +232,23 @@ def test_resume_refuses_a_checkpoint_of_the_whole_buffer_format(tmp_path):
         checkpoints.prepare_run_dir(compose(f"resume={run_dir}", "epochs=2"))
 
 
-def test_resume_takes_a_checkpoint_saved_before_a_key_was_added(tmp_path):
-    """``collector.batch_episodes`` came after runs were saved: a checkpoint without it resumes
-    (it meant ``false``), one of a run that set it to ``true`` still does not resume as false."""
+@pytest.mark.parametrize("key", ["batch_episodes", "split_cycle"])
+def test_resume_takes_a_checkpoint_saved_before_a_key_was_added(tmp_path, key):
+    """``collector.batch_episodes`` and ``collector.split_cycle`` came after runs were saved: a
+    checkpoint without one resumes (it meant ``false``), one of a run that set it to ``true``
+    still does not resume as false."""
     from omegaconf import OmegaConf
 
     run_dir = tmp_path / "old"
     run_dir.mkdir()
     saved = OmegaConf.to_container(compose("env=fetch_reach", "epochs=1"), resolve=True)
-    del saved["collector"]["batch_episodes"]
+    del saved["collector"][key]
     torch.save({"config": saved, "progress": {"epoch": 1}}, run_dir / "checkpoint.pt")
     resume = compose("env=fetch_reach", f"resume={run_dir}", "epochs=2")
     assert checkpoints.prepare_run_dir(resume)[0] == run_dir
-    saved["collector"]["batch_episodes"] = True
+    saved["collector"][key] = True
     torch.save({"config": saved, "progress": {"epoch": 1}}, run_dir / "checkpoint.pt")
-    with pytest.raises(ValueError, match=r"collector.batch_episodes: True \(checkpoint\)"):
+    with pytest.raises(ValueError, match=rf"collector.{key}: True \(checkpoint\)"):
         checkpoints.prepare_run_dir(resume)
 
 
