@@ -118,7 +118,9 @@ def loop_report(arms, sb3, bare, epochs: int) -> dict:
     }
 
 
-def build_report(args, sched, arms, sb3, load_before, wall_s) -> dict:
+def build_report(args, sched, arms, sb3, load_before, wall_s, torch_threads: int) -> dict:
+    """The JSON report; ``torch_threads``: those the arms ran with (a closed
+    ``MultiSyncCollector`` hands its workers' threads back to this process)."""
     results = {arm.name: arm_record(arm, sched["epochs"]) for arm in arms}
     base = results["uniform"]
     for rec in results.values():
@@ -160,6 +162,7 @@ def build_report(args, sched, arms, sb3, load_before, wall_s) -> dict:
     return {
         "meta": {
             **machine_info(),
+            "torch_threads": torch_threads,
             "device": "cpu",
             "load_avg_before": load_before,
             "load_avg_after": list(os.getloadavg()),

@@ -100,7 +100,8 @@ def main(argv=None) -> None:
     if sched["threads"] != "auto":
         sched["threads"] = int(sched["threads"])
     args.out = output_dir(args.out, args.quick, "training_overhead")
-    torch.set_num_threads(recipe.resolve_threads(sched["threads"]))
+    threads = recipe.resolve_threads(sched["threads"])
+    torch.set_num_threads(threads)
     load_before = list(os.getloadavg())
     start = time.perf_counter()
     arms = [RecipeArm(name, sched, args.seed) for name in ARMS]
@@ -127,7 +128,8 @@ def main(argv=None) -> None:
     finally:
         for arm in everyone:
             arm.close()
-    report = build_report(args, sched, arms, sb3, load_before, time.perf_counter() - start)
+    wall_s = time.perf_counter() - start
+    report = build_report(args, sched, arms, sb3, load_before, wall_s, threads)
     report["loop"] = loop_report(arms, sb3, bare, sched["epochs"])
     args.out.mkdir(parents=True, exist_ok=True)
     name = "training_overhead" + (f"_workers{workers}" if workers > 1 else "")

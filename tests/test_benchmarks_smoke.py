@@ -33,10 +33,12 @@ SAMPLING_KEYS = {
 }
 
 
-def run_quick(script: Path, out: Path, timeout: float = 600) -> subprocess.CompletedProcess:
-    """``script --quick --out out``; asserts it exits 0, with its output's tail if not."""
+def run_quick(
+    script: Path, out: Path, timeout: float = 600, *args: str
+) -> subprocess.CompletedProcess:
+    """``script --quick --out out *args``; asserts it exits 0, with its output's tail if not."""
     proc = subprocess.run(
-        [sys.executable, str(script), "--quick", "--out", str(out)],
+        [sys.executable, str(script), "--quick", "--out", str(out), *args],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -107,12 +109,23 @@ def test_targets_are_evaluated(report):
 TRAINING_SCRIPT = SCRIPT.parent / "training_overhead.py"
 
 
-def test_training_overhead_quick_writes_its_schema(tmp_path):
-    """benchmarks/training_overhead.py --quick: every arm timed, ratios and targets reported."""
+@pytest.mark.parametrize("workers", [1, 2])
+def test_training_overhead_quick_writes_its_schema(tmp_path, workers):
+    """benchmarks/training_overhead.py --quick: every arm timed, ratios and targets reported;
+    with --workers 2 (2 worker processes per recipe arm, the bare arm's AsyncVectorEnv) into
+    its own file, the same totals per cycle."""
     pytest.importorskip("stable_baselines3", reason="its SB3 arm needs the [bench] extra")
-    proc = run_quick(TRAINING_SCRIPT, tmp_path, timeout=300)
+    extra = ["--workers", "2", "--episodes-per-cycle", "2", "--eval-episodes", "2"]
+    proc = run_quick(TRAINING_SCRIPT, tmp_path, 300, *(extra if workers == 2 else []))
     assert "PASS" in proc.stdout or "MISS" in proc.stdout
-    report = json.loads((tmp_path / "training_overhead.json").read_text())
+    name = "training_overhead" + ("_workers2" if workers == 2 else "")
+    assert {p.name for p in tmp_path.iterdir()} == {f"{name}.json", f"{name}.png"}
+    report = json.loads((tmp_path / f"{name}.json").read_text())
+    assert report["schedule"]["workers"] == workers
+    steps = report["schedule"]["env_steps_per_cycle"]
+    assert steps == (1 if workers == 1 else 2) * 50  # FetchReach episodes of the whole cycle
+    for arm in (*report["arms"].values(), report["sb3"]):
+        assert arm["env_steps"] == steps * report["schedule"]["cycles"]
     meta = report["meta"]
     for key in ("date", "versions", "cpu_model", "torch_threads", "quick"):
         assert meta[key] is not None, key
