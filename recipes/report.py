@@ -152,6 +152,7 @@ def report_env(
         epoch_s = np.mean([np.median(run["epoch_s"]) for run in runs[arm]])
         statuses = ", ".join(f"{run['seed']} {run['status']}" for run in runs[arm])
         r_values = [run["energy_td_r"][1] for run in runs[arm] if "energy_td_r" in run]
+        r_values = [values for values in r_values if values.size]  # none within the epochs
         r = f"{np.mean([v[len(v) // 2] for v in r_values]):.2f}" if r_values else "–"
         solved = [r["at_reset"][1][-LAST:] for r in runs[arm] if "at_reset" in r]
         solved = [values.mean() for values in solved if values.size]

@@ -62,24 +62,42 @@ def test_runner_resumes_exports_and_report_reads_the_exports(tmp_path):
 
 
 def fake_run(
-    results: Path, arm: str, seed: int, success: list[float], status="finished", at_reset=None
+    results: Path,
+    arm: str,
+    seed: int,
+    success: list[float],
+    status="finished",
+    at_reset=None,
+    energy_td_r: dict | None = None,
 ):
+    """A run's exported logs, one epoch each 1000 env steps; ``energy_td_r``: ``{step: r}``."""
     run = results / "push" / arm / f"seed{seed}"
     scalars = {"test/success": success, "time/wall": [10.0 * (k + 1) for k in range(len(success))]}
     if at_reset is not None:
         scalars["test/success_at_reset"] = at_reset
-    for name, values in scalars.items():
+    rows = {name: dict(enumerate(values, 1)) for name, values in scalars.items()}
+    if energy_td_r is not None:
+        rows["analysis/energy_td_r"] = {step // 1000: r for step, r in energy_td_r.items()}
+    for name, values in rows.items():
         path = run / "scalars" / f"{name}.csv"
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text("".join(f"{1000 * (k + 1)},{v}\n" for k, v in enumerate(values)))
+        path.write_text("".join(f"{1000 * k},{v}\n" for k, v in values.items()))
     (run / "summary.json").write_text(json.dumps({"status": status}))
 
 
 def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tmp_path):
     results = tmp_path / "results"
     fake_run(results, "uniform", 1, [0.0, 0.0, 0.0])
-    # went on for a fourth epoch; logged the test episodes that start solved
-    fake_run(results, "ebp", 1, [0.0, 0.5, 0.5, 1.0], at_reset=[0.1, 0.2, 0.3, 0.9])
+    # went on for a fourth epoch; logged the test episodes that start solved, and the
+    # energy-TD r only after the first 3 epochs (a run resumed with analysis.energy_td_every)
+    fake_run(
+        results,
+        "ebp",
+        1,
+        [0.0, 0.5, 0.5, 1.0],
+        at_reset=[0.1, 0.2, 0.3, 0.9],
+        energy_td_r={4000: 0.37},
+    )
     fake_run(results, "per", 1, [0.0, 0.5], status="partial")
 
     def report(*args):
@@ -102,8 +120,10 @@ def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tm
     assert rows["| HER+EBP"][4] == "0.200 (1 runs)" and rows["| HER"][4] == "–"  # cut to 3
     assert rows["| HER+PER"][1] == "1 (seed1 partial)"
     assert rows["| HER"][7] == "–"  # HER's final success is 0: no sample-efficiency ratio
+    assert rows["| HER+EBP"][10] == "– |"  # no energy-TD r within the 3 epochs compared
     whole = report()["| HER+EBP"]
     assert whole[2] == "1.000 ± 0.000 @ 4000" and whole[4] == "0.375 (1 runs)"
+    assert whole[10] == "0.37 |"
 
     fake_run(results, "uniform", 1, [0.0, 0.0, 0.5])  # HER reaches its final 0.5 at 3000 steps
     rows = report("--epochs", "3")
