@@ -70,7 +70,7 @@ def parallel_env_collector(cfg, policy):
     return Collector(
         ParallelEnv(n, recipe.env_maker(cfg.env)),
         policy,
-        frames_per_batch=n * cfg.episodes_per_cycle * cfg.env.horizon,
+        frames_per_batch=recipe.cycle_steps(cfg),
         total_frames=-1,
         exploration_type=ExplorationType.RANDOM,
         env_device="cpu",
@@ -88,7 +88,7 @@ class Setup:
         env.close()
         self.collector = build(cfg, policy)
         self.batches = iter(self.collector)
-        self.episodes = cfg.collector.num_workers * cfg.episodes_per_cycle
+        self.episodes = recipe.cycle_episodes(cfg)
         self.times: list[float] = []
         self.calls: dict[str, list[float]] = {}  # seconds of each call, by method
         self.per_cycle: dict[str, list[float]] = {}  # their sum in each timed cycle

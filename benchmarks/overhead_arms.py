@@ -236,9 +236,7 @@ class BareArm:
                 self.times[phase].pop()
             return
         self.times.setdefault("total", []).append(sum(self.times[p][-1] for p in PHASES))
-        self.times.setdefault("env_steps", []).append(
-            recipe.cycle_episodes(self.cfg) * self.cfg.env.horizon
-        )
+        self.times.setdefault("env_steps", []).append(recipe.cycle_steps(self.cfg))
         self.times.setdefault("updates", []).append(self.learner.batches)
 
     def end_epoch(self, epoch: int) -> None:
@@ -269,7 +267,7 @@ class SB3Arm:
         env = gymnasium.make(cfg.env.id)
         action_dim = env.action_space.shape[0]
         max_u = float(env.action_space.high.max())
-        self.steps_per_cycle = recipe.cycle_episodes(cfg) * cfg.env.horizon
+        self.steps_per_cycle = recipe.cycle_steps(cfg)
         self.batches = recipe.updates_per_cycle(cfg)
         self.model = DDPG(
             "MultiInputPolicy",

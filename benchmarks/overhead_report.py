@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from machine import machine_info
 from overhead_arms import EPOCH_PHASES, PHASES, RecipeArm
-from utils import cycle_episodes
+from utils import cycle_steps
 
 
 def _rates(times: dict, work: str) -> dict:
@@ -174,7 +174,7 @@ def build_report(args, sched, arms, sb3, load_before, wall_s, torch_threads: int
             "env_id": cfg.env.id,
             "horizon": cfg.env.horizon,
             "seed": args.seed,
-            "env_steps_per_cycle": cycle_episodes(cfg) * cfg.env.horizon,
+            "env_steps_per_cycle": cycle_steps(cfg),
             "updates_per_cycle": arms[0].updates_per_cycle,
             "timed_cycles_per_arm": sched["epochs"] * sched["cycles"],
             "interleave": "cycle by cycle, round robin over uniform/ebp/per/sb3, first arm "

@@ -33,6 +33,7 @@ from utils import (  # first: the quiet start and the MuJoCo check, before torch
     check_config,
     check_env,
     cycle_episodes,
+    cycle_steps,
     evaluation_scores,
     make_energy,
     make_env,
@@ -79,12 +80,11 @@ def epoch_metrics(cfg, progress, rb, learner, test, reward_fn) -> dict[str, floa
     test_success, at_reset = evaluation_scores(test, reward_fn)
     means = progress.means()
     energy = rb.sampler.trajectory_energies(rb.storage)  # E_traj of the buffer
-    steps_per_cycle = cycle_episodes(cfg) * cfg.env.horizon
     metrics = {
         "test/success": test_success,
         "test/success_at_reset": at_reset,  # episodes that start solved
         "train/success": means.pop("train_success"),
-        "time/env_steps_per_s": steps_per_cycle / means.pop("collect_time"),
+        "time/env_steps_per_s": cycle_steps(cfg) / means.pop("collect_time"),
         "time/updates_per_s": updates_per_cycle(cfg) / means.pop("update_time"),
         **{f"train/{key}": value for key, value in means.items()},  # the update's metrics
         "buffer/energy_mean": energy.mean().item(),

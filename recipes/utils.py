@@ -321,7 +321,7 @@ def check_config(cfg: DictConfig) -> None:
     hidden = cfg.network.hidden
     if not (len(hidden) and all(_int_at_least(1)[0](width) for width in hidden)):
         raise ValueError(f"network.hidden={list(hidden)!r}: expected a list of ints >= 1.")
-    cycle = cycle_episodes(cfg) * cfg.env.horizon
+    cycle = cycle_steps(cfg)
     if cfg.buffer_size < cycle:
         raise ValueError(
             f"buffer_size={cfg.buffer_size}: smaller than one cycle's {cycle} frames "
@@ -343,13 +343,18 @@ def cycle_episodes(cfg: DictConfig, key: str = "episodes_per_cycle") -> int:
     return worker_episodes(cfg, key) * cfg.collector.num_workers
 
 
+def cycle_steps(cfg: DictConfig) -> int:
+    """Env steps of a cycle, all workers together (whole episodes of ``env.horizon`` steps)."""
+    return cycle_episodes(cfg) * cfg.env.horizon
+
+
 def updates_per_cycle(cfg: DictConfig) -> int:
     """DDPG updates per cycle: ``batches`` per worker (each of the authors' workers ran 40 a
     cycle, SPEC §4), ``batches`` in all with ``collector.split_cycle=true``, or
     ``collector.utd_ratio`` × the cycle's env steps when that is set."""
     if cfg.collector.utd_ratio is None:
         return cfg.batches * (1 if cfg.collector.split_cycle else cfg.collector.num_workers)
-    return max(1, round(cfg.collector.utd_ratio * cycle_episodes(cfg) * cfg.env.horizon))
+    return max(1, round(cfg.collector.utd_ratio * cycle_steps(cfg)))
 
 
 def anneal_updates(cfg: DictConfig) -> int:
