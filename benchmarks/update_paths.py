@@ -1,6 +1,7 @@
-"""One DDPG update three ways, interleaved in one process: the recipe's ``HERDDPGLoss`` on its
-bound networks, the same loss through ``DDPGLoss``'s per-call parameter swaps (the path before
-``agent.bind_params``), and the bare-PyTorch update of ``bare_ddpg_her.py``.
+"""One DDPG update five ways, interleaved in one process: the recipe's ``HERDDPGLoss`` on its
+bound networks, the same with ``compile=true`` and with ``precision=bf16``, the same loss
+through ``DDPGLoss``'s per-call parameter swaps (the path before ``agent.bind_params``), and the
+bare-PyTorch update of ``bare_ddpg_her.py``.
 
 Usage::
 
@@ -15,6 +16,7 @@ reported (never asserted). Writes ``update_paths.json``. Details: ``docs/benchma
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
@@ -70,13 +72,21 @@ def make_arms(sched: dict, cycles: int, seed: int) -> dict:
         bare.store(bare.rollout(bare.envs, cfg.episodes_per_cycle, explore=True))
     bare_batches = [bare.sample() for _ in range(20)]
     learner = arm.learner
-    return {
+    compiled = dataclasses.replace(learner, compile=True)  # the same nets, compiled rule
+    bf16 = dataclasses.replace(learner, precision="bf16")
+    t0 = time.perf_counter()
+    compiled.update(batches[0], 0)
+    compile_s = time.perf_counter() - t0
+    arms = {
         "bound": lambda i: learner.update(batches[i % 20], i),
+        "compiled": lambda i: compiled.update(batches[i % 20], i),
+        "bf16": lambda i: bf16.update(batches[i % 20], i),
         "swapping": lambda i: swapping_update(
             learner.loss_module, learner.optimizer, batches[i % 20]
         ),
         "bare": lambda i: bare.update(bare_batches[i % 20]),
     }
+    return arms, compile_s
 
 
 def measure(arms: dict, updates: int, rounds: int) -> dict:
@@ -117,15 +127,15 @@ def main(argv=None) -> None:
         },
         "ms_per_update": {},
     }
-    arms = make_arms(sched, cycles=3 if not args.quick else 1, seed=args.seed)
+    arms, result["compile_s"] = make_arms(sched, cycles=3 if not args.quick else 1, seed=args.seed)
     for n in threads:
         torch.set_num_threads(n)
         result["ms_per_update"][str(n)] = medians = measure(arms, updates, rounds)
         print(
             f"threads={n}: "
             + ", ".join(f"{k} {v:.2f} ms" for k, v in medians.items())
-            + f"; bound/bare {medians['bound'] / medians['bare']:.3f}, "
-            f"swapping/bare {medians['swapping'] / medians['bare']:.3f}"
+            + "; vs bare: "
+            + ", ".join(f"{k} {v / medians['bare']:.3f}" for k, v in medians.items() if k != "bare")
         )
     out.mkdir(parents=True, exist_ok=True)
     (out / "update_paths.json").write_text(json.dumps(result, indent=2))

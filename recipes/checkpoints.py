@@ -29,6 +29,8 @@ RESUMABLE_KEYS = (
     "epochs",
     "device",
     "threads",
+    "compile",
+    "compile_mode",
     "analysis",
     "collector.backend",
     "collector.num_workers",
@@ -143,6 +145,9 @@ ADDED_KEYS = {
     ("collector", "split_cycle"): False,
     ("algo", "name"): "ddpg",
     ("buffer_device",): "cpu",
+    ("compile",): False,
+    ("compile_mode",): "default",
+    ("precision",): "fp32",
 }
 
 

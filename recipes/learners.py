@@ -1,10 +1,11 @@
 """The learner of ``ddpg_her_ebp.py`` for each ``algo``: DDPG (``agent.py``), TD3
 (``agent_td3.py``) or SAC (``agent_sac.py``), and the update rule each applies to a relabeled
 batch. Every rule returns the same things: the logged means and ``|δ|`` per row (PER's new
-priorities)."""
+priorities). ``compile`` and ``precision`` apply to the rules here (docs/recipe.md, Speed)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import torch
@@ -27,13 +28,31 @@ class Learner:
     optimizer: torch.optim.Optimizer
     target_updater: SoftUpdate
     policy_delay: int = 1  # TD3: the actor is updated on every policy_delay-th update
+    precision: str = "fp32"  # bf16: the losses' forward under bfloat16 autocast
+    compile: bool = False  # torch.compile of the update rule
+    compile_mode: str = "default"
+
+    def __post_init__(self):
+        rule = UPDATES[self.algo]
+        self._rule = torch.compile(rule, mode=self.compile_mode) if self.compile else rule
 
     def update(self, batch: TensorDictBase, step: int) -> tuple[dict, torch.Tensor]:
         """One gradient step on ``batch`` ``[B]``, the ``step``-th of the run.
 
-        Returns ``(metrics, abs_td_error [B])``; metrics are tensors (no host sync).
+        Returns ``(metrics, abs_td_error [B])`` in float32; metrics are tensors (no host sync).
         """
-        return UPDATES[self.algo](self, batch, step)
+        metrics, abs_td_error = self._rule(self, batch, step % self.policy_delay == 0)
+        if self.precision == "fp32":
+            return metrics, abs_td_error
+        return {k: v.float() for k, v in metrics.items()}, abs_td_error.float()
+
+    def autocast(self):
+        """The context of the losses' forward: bfloat16 autocast on the learner's device with
+        ``precision=bf16`` (the parameters, the backward and Adam stay float32)."""
+        if self.precision == "fp32":
+            return contextlib.nullcontext()
+        device = next(self.loss_module.parameters()).device
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
 
     @torch.no_grad()
     def abs_td_error(self, batch: TensorDictBase) -> torch.Tensor:
@@ -46,8 +65,9 @@ class Learner:
         return self.loss_module.qvalue_v2_loss(batch)[1]["td_error"]
 
 
-def ddpg_update(learner: Learner, batch, step):
-    loss = learner.loss_module(batch)
+def ddpg_update(learner: Learner, batch, update_actor: bool):
+    with learner.autocast():
+        loss = learner.loss_module(batch)
     learner.optimizer.zero_grad()
     (loss["loss_actor"] + loss["loss_value"]).backward()
     learner.optimizer.step()
@@ -60,12 +80,14 @@ def ddpg_update(learner: Learner, batch, step):
     return metrics, loss["td_error"].sqrt()  # DDPGLoss's td_error is δ²
 
 
-def td3_update(learner: Learner, batch, step):
-    loss_critic, critic_out = learner.loss_module.value_loss(batch)  # twin critics, clipped
+def td3_update(learner: Learner, batch, update_actor: bool):
+    with learner.autocast():
+        loss_critic, critic_out = learner.loss_module.value_loss(batch)  # twin critics, clipped
     metrics = dict(loss_critic=loss_critic.detach(), q_mean=critic_out["pred_value"].mean())
     total = loss_critic
-    if step % learner.policy_delay == 0:  # delayed actor update
-        loss_actor, actor_out = learner.loss_module.actor_loss(batch)
+    if update_actor:  # delayed: every policy_delay-th update
+        with learner.autocast():
+            loss_actor, actor_out = learner.loss_module.actor_loss(batch)
         total = total + loss_actor
         metrics.update(loss_actor=loss_actor.detach(), action_l2=actor_out["action_penalty"])
     learner.optimizer.zero_grad()  # the actor's grads stay None between its updates: Adam skips it
@@ -74,8 +96,9 @@ def td3_update(learner: Learner, batch, step):
     return metrics, critic_out["td_error"].detach().max(0).values.sqrt()  # δ² per critic
 
 
-def sac_update(learner: Learner, batch, step):
-    loss = learner.loss_module(batch)  # writes |δ| (max over the critics) to batch["td_error"]
+def sac_update(learner: Learner, batch, update_actor: bool):
+    with learner.autocast():  # writes |δ| (max over the critics) to batch["td_error"]
+        loss = learner.loss_module(batch)
     learner.optimizer.zero_grad()
     (loss["loss_actor"] + loss["loss_qvalue"] + loss["loss_alpha"]).backward()
     learner.optimizer.step()
@@ -110,9 +133,14 @@ def make_learner(cfg: DictConfig, env: TransformedEnv, device):
     else:
         raise ValueError(f"algo.name={name!r}: expected one of {sorted(UPDATES)}.")
     delay = cfg.algo.policy_delay if name == "td3" else 1
-    return (
-        actor,
-        exploration_policy,
-        normalizers,
-        Learner(name, loss, optimizer, target_updater, delay),
+    learner = Learner(
+        name,
+        loss,
+        optimizer,
+        target_updater,
+        delay,
+        precision=cfg.precision,
+        compile=cfg.compile,
+        compile_mode=cfg.compile_mode,
     )
+    return actor, exploration_policy, normalizers, learner

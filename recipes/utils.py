@@ -261,6 +261,10 @@ def _real_in(low: float, high: float, open_low: bool = False):
     return ok, f"a number in {'(' if open_low else '['}{low}, {high}]"
 
 
+def _one_of(*allowed: str):
+    return (lambda v: v in allowed), "one of " + ", ".join(allowed)
+
+
 _POSITIVE, _FRACTION = _real_in(0, math.inf, open_low=True), _real_in(0, 1)
 _CONFIG_RANGES = {  # key: (predicate, what it expects)
     "seed": _int_at_least(0),
@@ -283,6 +287,11 @@ _CONFIG_RANGES = {  # key: (predicate, what it expects)
     "normalizer.clip_obs": _POSITIVE,
     "normalizer.clip_range": _POSITIVE,
     "normalizer.eps": _POSITIVE,
+    "compile": (lambda v: isinstance(v, bool), "true or false"),
+    "compile_mode": _one_of(
+        "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"
+    ),
+    "precision": _one_of("fp32", "bf16"),
 }
 
 

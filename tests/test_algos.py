@@ -10,6 +10,7 @@ import sys
 import pytest
 import torch
 from test_recipe import ROOT, compose
+from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 sys.path.insert(0, str(ROOT / "recipes"))
@@ -72,9 +73,83 @@ def test_algo_presets_and_their_bad_values():
         (["algo=sac", "algo.alpha_init=0"], "algo.alpha_init=0: expected a finite number > 0"),
         (["algo=sac", "algo.target_entropy=high"], "algo.target_entropy='high': expected auto"),
         (["algo=ddpg", "algo.name=ppo"], "algo.name='ppo': expected one of"),
+        (["precision=fp16"], "precision='fp16': expected one of fp32, bf16"),
+        (["compile=yes"], "compile='yes': expected true or false"),
+        (["compile_mode=fast"], "compile_mode='fast': expected one of default, reduce-overhead"),
     ]:
         with pytest.raises(ValueError, match=message.replace("(", r"\(")):
             utils.check_config(compose("env=fetch_reach", *overrides))
+
+
+# ---- precision and compile (every algo's update rule) ---------------------------------------
+
+
+class MatmulDtypes(TorchDispatchMode):
+    """The input dtypes of every matrix product dispatched inside the context."""
+
+    PRODUCTS = {torch.ops.aten.mm, torch.ops.aten.bmm, torch.ops.aten.addmm, torch.ops.aten.baddbmm}
+
+    def __init__(self):
+        super().__init__()
+        self.dtypes: set[torch.dtype] = set()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.overloadpacket in self.PRODUCTS:
+            self.count += 1
+            self.dtypes |= {a.dtype for a in args if isinstance(a, torch.Tensor)}
+        return func(*args, **(kwargs or {}))
+
+
+def learners_on_one_batch(algo: str, *variants: list[str]):
+    """A learner per list of overrides, all with the same initial nets, and one batch."""
+    built = []
+    for overrides in variants:
+        torch.manual_seed(0)  # the same initial nets (the env's reset is not seeded)
+        built.append(build(f"algo={algo}", *overrides))
+    return [learner for *_, learner, _ in built], built[0][-1]
+
+
+def one_update(learner, batch):
+    torch.manual_seed(1)  # SAC's draws
+    with MatmulDtypes() as products:
+        metrics, abs_td = learner.update(batch.clone(), 0)
+    return metrics, abs_td, products
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "td3", "sac"])
+def test_bf16_precision_runs_every_matmul_of_the_update_in_bf16_and_keeps_fp32_weights(algo):
+    (fp32, bf16), batch = learners_on_one_batch(algo, [], ["precision=bf16"])
+    metrics32, td32, products32 = one_update(fp32, batch)
+    metrics16, td16, products16 = one_update(bf16, batch)
+    assert products32.dtypes == {torch.float32} and products16.dtypes == {torch.bfloat16}
+    assert products16.count == products32.count >= 20  # forward and backward products alike
+    assert {p.dtype for p in bf16.loss_module.parameters()} == {torch.float32}
+    assert {v.dtype for v in (*metrics16.values(), td16)} == {torch.float32}
+    # bf16 keeps 8 bits of mantissa: the same update to within a few per cent, not bit for bit
+    assert not torch.equal(td16, td32)
+    torch.testing.assert_close(td16, td32, rtol=0.1, atol=0.02)  # SAC: one row 7.5 % off
+    torch.testing.assert_close(
+        metrics16["loss_critic"], metrics32["loss_critic"], rtol=0.05, atol=0
+    )
+
+
+def test_compiled_ddpg_update_trains_the_nets_as_the_eager_update():
+    (eager, compiled), batch = learners_on_one_batch("ddpg", [], ["compile=true"])
+    initial = {k: v.clone() for k, v in eager.loss_module.state_dict().items()}
+    for learner in (eager, compiled):
+        for step in range(3):
+            metrics, abs_td = learner.update(batch.clone(), step)
+        learner.last = metrics, abs_td
+    trained, trained_c = eager.loss_module.state_dict(), compiled.loss_module.state_dict()
+    assert trained.keys() == trained_c.keys()  # the checkpoint's layout does not change
+    for key in trained:
+        torch.testing.assert_close(trained_c[key], trained[key], rtol=1e-4, atol=1e-5)
+    moved = [k for k in trained if k.endswith("weight") and not torch.equal(trained[k], initial[k])]
+    assert len(moved) >= 8  # actor and critic layers were trained (the targets move per cycle)
+    (metrics, abs_td), (metrics_c, abs_td_c) = eager.last, compiled.last
+    assert set(metrics_c) == set(metrics)
+    torch.testing.assert_close(abs_td_c, abs_td, rtol=1e-4, atol=1e-5)
 
 
 # ---- TD3 ----------------------------------------------------------------------------------
@@ -125,8 +200,10 @@ def test_td3_actor_loss_reads_the_first_critic_and_adds_the_action_penalty():
     torch.testing.assert_close(meta["action_penalty"], (td["action"] ** 2).mean())
 
 
-def test_td3_updates_the_actor_every_policy_delay_updates_and_the_critics_every_update():
-    cfg, actor, _, learner, batch = build("algo=td3", "algo.policy_delay=3")
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compile"])
+def test_td3_updates_the_actor_every_policy_delay_updates_and_the_critics_every_update(compiled):
+    """Also under ``compile=true``: the compiled rule must not freeze the first update's branch."""
+    cfg, actor, _, learner, batch = build("algo=td3", "algo.policy_delay=3", f"compile={compiled}")
     loss = learner.loss_module
     actor_weight = loss.actor_network_params.flatten_keys()["module.2.module.0.weight"]
     critic_weight = loss.qvalue_network_params.flatten_keys()["module.3.module.0.weight"]

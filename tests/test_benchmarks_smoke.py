@@ -236,10 +236,11 @@ def test_algo_speed_quick_writes_its_schema(tmp_path):
 
 
 def test_update_paths_quick_writes_its_schema(tmp_path):
-    """The three update paths (bound networks, DDPGLoss's swaps, bare PyTorch) each time a
-    positive ms per update at the quick size."""
+    """The five update paths (bound networks, compiled, bf16, DDPGLoss's swaps, bare PyTorch)
+    each time a positive ms per update at the quick size."""
     run_quick(SCRIPT.parent / "update_paths.py", tmp_path, timeout=600)
     report = json.loads((tmp_path / "update_paths.json").read_text())
     assert report["meta"]["versions"]["torchrl"] and report["schedule"]["updates"] == 2
     (medians,) = report["ms_per_update"].values()
-    assert set(medians) == {"bound", "swapping", "bare"} and min(medians.values()) > 0
+    assert set(medians) == {"bound", "compiled", "bf16", "swapping", "bare"}
+    assert min(medians.values()) > 0 and report["compile_s"] > 0

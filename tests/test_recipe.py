@@ -154,6 +154,31 @@ def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler,
     assert scalar(stopped, "progress/env_steps")[-1][0] == 6 * steps_per_cycle
 
 
+def test_compiled_bf16_run_trains_with_per_and_resumes_eager(tmp_path):
+    """``compile=true precision=bf16`` end to end (PER: its priorities come back as float32),
+    and its checkpoint resumes with ``compile=false`` (the state dict is the eager one's)."""
+    run_dir = tmp_path / "run"
+    first = run(
+        "env=fetch_reach",
+        "sampler=per",
+        "epochs=1",
+        *TINY,
+        "compile=true",
+        "precision=bf16",
+        f"run_dir={run_dir}",
+    )
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert checkpoint(run_dir)["config"]["precision"] == "bf16"
+    losses = [value for _, value in scalar(run_dir, "train/loss_critic")]
+    assert len(losses) == 1 and 0 < losses[0] < 10  # finite, rewards in {-1, 0}
+    second = run(
+        "env=fetch_reach", "sampler=per", "epochs=2", *TINY, "precision=bf16", f"resume={run_dir}"
+    )
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert [step for step, _ in scalar(run_dir, "test/success")] == [300, 600]
+    assert checkpoint(run_dir)["progress"]["updates"] == 2 * 3 * 5
+
+
 # runs the recipe with argv[1:], SIGKILLed where epoch 2's checkpoint is written (after the
 # epoch's log_metrics, before checkpoint.pt is replaced)
 KILLED_AT_EPOCH_2_CHECKPOINT = """
@@ -232,24 +257,50 @@ def test_resume_refuses_a_checkpoint_of_the_whole_buffer_format(tmp_path):
         checkpoints.prepare_run_dir(compose(f"resume={run_dir}", "epochs=2"))
 
 
-@pytest.mark.parametrize("key", ["batch_episodes", "split_cycle"])
-def test_resume_takes_a_checkpoint_saved_before_a_key_was_added(tmp_path, key):
-    """``collector.batch_episodes`` and ``collector.split_cycle`` came after runs were saved: a
-    checkpoint without one resumes (it meant ``false``), one of a run that set it to ``true``
-    still does not resume as false."""
+@pytest.mark.parametrize(
+    "path, changed",
+    [
+        (("collector", "batch_episodes"), True),
+        (("collector", "split_cycle"), True),
+        (("precision",), "bf16"),
+    ],
+)
+def test_resume_takes_a_checkpoint_saved_before_a_key_was_added(tmp_path, path, changed):
+    """``collector.batch_episodes``, ``collector.split_cycle`` and ``precision`` came after runs
+    were saved: a checkpoint without one resumes (it meant today's default), one of a run that
+    set another value still does not resume with the default."""
     from omegaconf import OmegaConf
 
     run_dir = tmp_path / "old"
     run_dir.mkdir()
     saved = OmegaConf.to_container(compose("env=fetch_reach", "epochs=1"), resolve=True)
-    del saved["collector"][key]
+    parent = saved["collector"] if len(path) == 2 else saved
+    del parent[path[-1]]
     torch.save({"config": saved, "progress": {"epoch": 1}}, run_dir / "checkpoint.pt")
     resume = compose("env=fetch_reach", f"resume={run_dir}", "epochs=2")
     assert checkpoints.prepare_run_dir(resume)[0] == run_dir
-    saved["collector"][key] = True
+    parent[path[-1]] = changed
     torch.save({"config": saved, "progress": {"epoch": 1}}, run_dir / "checkpoint.pt")
-    with pytest.raises(ValueError, match=rf"collector.{key}: True \(checkpoint\)"):
+    key = ".".join(path)
+    with pytest.raises(ValueError, match=rf"{key}: {changed!r} \(checkpoint\)"):
         checkpoints.prepare_run_dir(resume)
+
+
+def test_resume_may_turn_compile_on_or_off(tmp_path):
+    """``compile`` and ``compile_mode`` change only how the same update runs: a run saved
+    before they existed, or with other values, resumes with them on; ``precision`` does not."""
+    from omegaconf import OmegaConf
+
+    run_dir = tmp_path / "old"
+    run_dir.mkdir()
+    saved = OmegaConf.to_container(compose("env=fetch_reach", "epochs=1"), resolve=True)
+    before = {k: v for k, v in saved.items() if k not in ("compile", "compile_mode")}
+    resume = compose("env=fetch_reach", f"resume={run_dir}", "epochs=2", "compile=true")
+    for config in (before, {**saved, "compile_mode": "max-autotune"}):
+        torch.save({"config": config, "progress": {"epoch": 1}}, run_dir / "checkpoint.pt")
+        assert checkpoints.prepare_run_dir(resume)[0] == run_dir
+    with pytest.raises(ValueError, match=r"precision: 'fp32' \(checkpoint\)"):
+        checkpoints.prepare_run_dir(OmegaConf.merge(resume, {"precision": "bf16"}))
 
 
 def test_progress_of_a_checkpoint_with_the_old_buffer_energies_loads():

@@ -14,6 +14,13 @@ threads: auto             # torch threads of the learner: auto = every core (the
                           # it updates); 1 when two runs share a 2-core box
 run_dir: runs/${env.name}/${sampler.name}/seed${seed}   # logs, config.yaml, checkpoint
 resume: null              # the run_dir of an earlier run: continue it from its checkpoint
+compile: false            # true: torch.compile the update rule (loss forward, its backward graph), as
+                          # TorchRL's sota-implementations; slower on the 2-core CPU measured
+                          # (docs/benchmarks.md, Update speed options), so not the default
+compile_mode: default     # torch.compile mode: default | reduce-overhead | max-autotune |
+                          # max-autotune-no-cudagraphs
+precision: fp32           # fp32 | bf16: the losses' forward under bfloat16 autocast on the learner's
+                          # device (parameters, backward and Adam stay float32); not the default
 
 # Schedule: an epoch is `cycles` cycles, then `eval_episodes` deterministic test episodes per
 # worker; a cycle is `episodes_per_cycle` whole episodes per worker, `batches` updates, then
