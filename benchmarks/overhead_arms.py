@@ -42,6 +42,7 @@ FULL = dict(
     eval_episodes=10,
     threads="auto",
     workers=1,
+    compile=False,
 )
 QUICK = dict(
     env="fetch_reach",
@@ -55,6 +56,7 @@ QUICK = dict(
     eval_episodes=1,
     threads=1,
     workers=1,
+    compile=False,
 )
 
 
@@ -68,7 +70,7 @@ def recipe_config(sampler: str, sched: dict, seed: int):
 
     ``sched`` counts episodes per cycle, test episodes and updates in all; with ``workers`` > 1
     the recipe splits them over its workers (``collector.split_cycle=true``): the one-worker
-    schedule, collected by parallel processes.
+    schedule, collected by parallel processes. ``compile``: the recipe's ``compile`` key.
     """
     overrides = [
         f"env={sched['env']}",
@@ -78,6 +80,7 @@ def recipe_config(sampler: str, sched: dict, seed: int):
         f"threads={sched['threads']}",
         f"collector.num_workers={sched['workers']}",
         "collector.split_cycle=true",
+        f"compile={sched['compile']}",
         f"epochs={sched['epochs']}",
         f"cycles={sched['cycles']}",
         f"episodes_per_cycle={sched['episodes_per_cycle']}",

@@ -6,12 +6,14 @@ Usage::
     .venv/bin/python benchmarks/training_overhead.py --cycles 20 --epochs 2
     .venv/bin/python benchmarks/training_overhead.py --quick --out /tmp/bench   # CI smoke size
     .venv/bin/python benchmarks/training_overhead.py --workers 2   # 2 env processes
+    .venv/bin/python benchmarks/training_overhead.py --workers 2 --compile   # compile=true
 
 The analog of the paper's Table 2 (training time relative to HER: EBP ~0.97-1.02x, PER 2-11x).
 
 Arms, all in one process on the same schedule, interleaved cycle by cycle: the recipe's learner
 (``uniform``, ``ebp``, ``per``; ``overhead_arms.py``), the bare-PyTorch DDPG+HER and SB3 DDPG +
-HER. ``--workers N`` collects each cycle's episodes with N env processes: the recipe with
+HER. ``--compile`` runs the recipe arms with ``compile=true`` (the compile, on each arm's
+first update, is in no timed cycle: it falls in the warm-up). ``--workers N`` collects each cycle's episodes with N env processes: the recipe with
 ``collector.num_workers=N`` (``MultiSyncCollector``) and ``collector.utd_ratio`` keeping the
 updates per cycle, the bare loop with an ``AsyncVectorEnv`` of N envs; SB3 keeps one env. The
 report (``overhead_report.py``) gives per-phase seconds per epoch, ratios and the
@@ -79,6 +81,12 @@ def parse_args(argv=None):
         "collector.num_workers, the bare arm's AsyncVectorEnv; results go to "
         "training_overhead_workersN.json/.png for N > 1",
     )
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        default=None,
+        help="the recipe arms with compile=true; results go to training_overhead*_compile.json",
+    )
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument(
         "--out",
@@ -133,6 +141,7 @@ def main(argv=None) -> None:
     report["loop"] = loop_report(arms, sb3, bare, sched["epochs"])
     args.out.mkdir(parents=True, exist_ok=True)
     name = "training_overhead" + (f"_workers{workers}" if workers > 1 else "")
+    name += "_compile" if sched["compile"] else ""
     (args.out / f"{name}.json").write_text(json.dumps(report, indent=2) + "\n")
     plot(report, args.out / f"{name}.png")
     print_report(report)
