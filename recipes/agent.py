@@ -296,7 +296,7 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
 
     ``loss_value`` and ``loss_actor`` run the same steps as ``DDPGLoss``'s on networks bound to
     their parameters for good (:func:`bind_params`) instead of swapping the parameters in and
-    out on every call (1.0 of 19.7 ms an update at 1 thread here: ``update_paths.py``);
+    out on every call (5 % of an update at 1 thread here, 10 % at 2: ``update_paths.py``);
     ``tests/test_recipe.py`` checks them against ``DDPGLoss``'s own, bit for bit.
 
     Output keys: those of ``DDPGLoss`` plus ``action_penalty`` (the penalty before its
