@@ -15,11 +15,11 @@ import copy
 
 import torch
 from omegaconf import DictConfig
+from tensor_networks import TensorActor, TensorCritic, read
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.envs import TransformedEnv
-from torchrl.envs.utils import step_mdp
 from torchrl.modules import MLP, AdditiveGaussianModule, EGreedyModule, TanhModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, group_optimizers
 from torchrl.objectives.utils import ValueEstimators, distance_loss
@@ -325,6 +325,14 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
         bound["_target_actor_critic"] = bind_params(
             self.actor_critic, self._target_params(), trained=False
         )
+        target_actor, target_critic = bound["_target_actor_critic"].module
+        bound["_paths"] = {  # the same networks as functions of tensors (tensor_networks.py)
+            "actor": TensorActor(bound["_actor"]),
+            "critic": TensorCritic(bound["_critic"]),
+            "detached_critic": TensorCritic(bound["_detached_critic"]),
+            "target_actor": TensorActor(target_actor),
+            "target_critic": TensorCritic(target_critic),
+        }
 
     def _target_params(self) -> TensorDictBase:
         return TensorDict(  # the layout of DDPGLoss._cached_target_params, not cached
@@ -353,11 +361,13 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
 
     def loss_value(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         weights = self._maybe_get_priority_weight(tensordict)
-        td = self._critic(tensordict.select(*self.value_network.in_keys, strict=False).detach())
-        pred_value = td.get(self.tensor_keys.state_action_value).squeeze(-1)
-        next_td = self._target_actor_critic(step_mdp(tensordict, keep_other=False))
+        paths = self._paths
+        critic, target_actor = paths["critic"], paths["target_actor"]
+        pred_value = critic(*read(tensordict, critic.in_keys)).squeeze(-1)
+        next_obs = read(tensordict, target_actor.in_keys, next_step=True)
+        next_value = paths["target_critic"](*next_obs, target_actor(*next_obs))
         target_value = self.value_estimator.value_estimate(
-            tensordict, next_value=next_td.get(self.tensor_keys.state_action_value)
+            tensordict, next_value=next_value
         ).squeeze(-1)
         loss = distance_loss(pred_value, target_value, loss_function=self.loss_function)
         td_error = (pred_value - target_value).pow(2).detach()
@@ -373,14 +383,12 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
         return self._reduce_loss(loss, tensordict, weights=weights), metadata
 
     def loss_actor(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        td = tensordict.select(
-            *self.actor_in_keys, *self.value_exclusive_keys, strict=False
-        ).detach()
-        td = self._actor(td)
-        action = td.get(self.actor_network.out_keys[0])
-        td = self._detached_critic(td)
+        actor = self._paths["actor"]
+        obs = read(tensordict, actor.in_keys)
+        action = actor(*obs)
+        q = self._paths["detached_critic"](*obs, action)
         penalty = (action / self.max_action).pow(2).mean()
-        loss = -td.get(self.tensor_keys.state_action_value).mean() + self.action_l2 * penalty
+        loss = -q.mean() + self.action_l2 * penalty
         return loss, {"action_penalty": penalty.detach()}
 
 

@@ -1,0 +1,80 @@
+"""The recipe's actor and critic (``agent.make_actor``, ``agent.make_critic``) as functions of
+tensors, for the DDPG loss's hot path: the same modules, parameters and operations, without
+the four ``TensorDictModule`` dispatches of each ``TensorDictSequential`` call (≈ 0.2 ms a
+network call here, five calls an update: docs/benchmarks.md, Update speed options).
+
+The collectors, the checkpoints and every other user keep the ``TensorDictSequential``s; a
+network of another layout is refused by name, so a change to ``agent.py`` fails loudly here
+(``tests/test_recipe.py`` checks the losses bit for bit against ``DDPGLoss``'s own).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.modules import MLP, TanhModule, ValueOperator
+
+
+def _children(network: TensorDictSequential, kinds: tuple, role: str) -> list:
+    children = list(network.module) if isinstance(network, TensorDictSequential) else []
+    layout = [type(child).__name__ for child in children]
+    if len(children) != len(kinds) or not all(map(isinstance, children, kinds)):
+        raise TypeError(
+            f"tensor_networks: the {role} is not agent.py's layout "
+            f"({', '.join(k.__name__ for k in kinds)}); got [{', '.join(layout)}]. Update "
+            "tensor_networks.py with agent.py."
+        )
+    return children
+
+
+class TensorActor:
+    """``π(o, g) = low + (high − low)·(tanh(MLP(ô, ĝ)) + 1)/2``: TanhModule's steps."""
+
+    def __init__(self, actor: TensorDictSequential):
+        obs, goal, mlp, tanh = _children(
+            actor, (TensorDictModule, TensorDictModule, TensorDictModule, TanhModule), "actor"
+        )
+        if not isinstance(mlp.module, MLP) or tanh.clamp or len(tanh.out_keys) != 1:
+            raise TypeError("tensor_networks: the actor's MLP or TanhModule is not agent.py's.")
+        self.in_keys = (obs.in_keys[0], goal.in_keys[0])
+        self.out_key = tanh.out_keys[0]
+        self._obs, self._goal, self._mlp = obs.module, goal.module, mlp.module
+        self._low = getattr(tanh, f"{self.out_key}_low")
+        self._high = getattr(tanh, f"{self.out_key}_high")
+        self._rescale = bool(tanh.non_trivial)  # TanhModule tests the dict: always rescales
+
+    def __call__(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        action = self._mlp(self._obs(obs), self._goal(goal)).tanh()
+        if self._rescale:
+            action = self._low + (self._high - self._low) * (action + 1) / 2
+        return action
+
+
+class TensorCritic:
+    """``Q(o, g, a) = MLP(ô, ĝ, a / max_u)``: ``[B, 1]``."""
+
+    def __init__(self, critic: TensorDictSequential):
+        obs, goal, rescale, value = _children(
+            critic,
+            (TensorDictModule, TensorDictModule, TensorDictModule, ValueOperator),
+            "critic",
+        )
+        if not isinstance(value.module, MLP):
+            raise TypeError("tensor_networks: the critic's MLP is not agent.py's.")
+        self.in_keys = (obs.in_keys[0], goal.in_keys[0], rescale.in_keys[0])
+        self._obs, self._goal, self._rescale, self._mlp = (
+            obs.module,
+            goal.module,
+            rescale.module,
+            value.module,
+        )
+
+    def __call__(self, obs: torch.Tensor, goal: torch.Tensor, action: torch.Tensor):
+        return self._mlp(self._obs(obs), self._goal(goal), self._rescale(action))
+
+
+def read(batch: TensorDictBase, keys: tuple, *, next_step: bool = False) -> list[torch.Tensor]:
+    """``batch[key]`` (or ``batch["next", key]``) for each of ``keys``, detached (as
+    ``DDPGLoss`` detaches its inputs: a batch that carries a graph does not train through it)."""
+    return [batch.get(("next", key) if next_step else key).detach() for key in keys]
