@@ -13,9 +13,10 @@ The analog of the paper's Table 2 (training time relative to HER: EBP ~0.97-1.02
 Arms, all in one process on the same schedule, interleaved cycle by cycle: the recipe's learner
 (``uniform``, ``ebp``, ``per``; ``overhead_arms.py``), the bare-PyTorch DDPG+HER and SB3 DDPG +
 HER. ``--compile`` runs the recipe arms with ``compile=true`` (the compile, on each arm's
-first update, is in no timed cycle: it falls in the warm-up). ``--workers N`` collects each cycle's episodes with N env processes: the recipe with
-``collector.num_workers=N`` (``MultiSyncCollector``) and ``collector.utd_ratio`` keeping the
-updates per cycle, the bare loop with an ``AsyncVectorEnv`` of N envs; SB3 keeps one env. The
+first update, is in no timed cycle: it falls in the warm-up). ``--workers N`` collects each
+cycle's episodes with N env processes: the recipe with ``collector.num_workers=N``
+(``MultiSyncCollector``) and ``collector.split_cycle=true`` keeping the one-worker schedule, the
+bare loop with an ``AsyncVectorEnv`` of N envs; SB3 keeps one env. The
 report (``overhead_report.py``) gives per-phase seconds per epoch, ratios and the
 targets (PASS / MISS, never asserted). Details: ``docs/benchmarks.md``.
 """

@@ -1,0 +1,115 @@
+"""recipes/tensor_networks.py: the actor and critic as functions of tensors are the
+``TensorDictSequential``s of ``agent.py``, bit for bit, and another layout is refused."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from test_recipe import ROOT
+from torchrl.data import Bounded
+from torchrl.modules import MLP, TanhModule
+
+sys.path.insert(0, str(ROOT / "recipes"))
+import agent  # noqa: E402
+from tensor_networks import TensorActor, TensorCritic, read  # noqa: E402
+
+from torchrl_ebp.normalizers import RunningNormalizer  # noqa: E402
+
+
+def normalizers(obs_dim=5, goal_dim=3):
+    obs, goal = RunningNormalizer(obs_dim), RunningNormalizer(goal_dim)
+    torch.manual_seed(0)
+    obs.update(torch.randn(64, obs_dim) * 3 + 2)  # non-trivial statistics
+    goal.update(torch.randn(64, goal_dim) * 0.5 - 1)
+    return obs, goal
+
+
+def actor_of(spec: Bounded, norms) -> TensorDictSequential:
+    """``agent.make_actor``'s layout on a hand-made action spec."""
+    torch.manual_seed(1)
+    return TensorDictSequential(
+        *agent.normalize_modules(norms),
+        TensorDictModule(
+            MLP(in_features=8, out_features=2, num_cells=[16, 16]),
+            in_keys=["observation_norm", "desired_goal_norm"],
+            out_keys=["action_param"],
+        ),
+        TanhModule(in_keys=["action_param"], out_keys=["action"], spec=spec),
+        selected_out_keys=["action"],
+    )
+
+
+def batch(n=32):
+    torch.manual_seed(2)
+    return TensorDict(
+        {
+            "observation": torch.randn(n, 5) * 4,
+            "desired_goal": torch.randn(n, 3),
+            "action": torch.rand(n, 2) * 2 - 1,
+            "next": {"observation": torch.randn(n, 5), "desired_goal": torch.randn(n, 3)},
+        },
+        batch_size=[n],
+    )
+
+
+@pytest.mark.parametrize("low, high", [(-1.0, 1.0), (-2.0, 3.0)])
+def test_tensor_actor_is_the_sequential_actor_bit_for_bit(low, high):
+    """Also on a bound other than [-1, 1] (TanhModule's rescale ``low + (high-low)(t+1)/2``)."""
+    spec = Bounded(low, high, shape=(2,))
+    actor = actor_of(spec, normalizers())
+    data = batch()
+    expected = actor(data.select("observation", "desired_goal").clone())["action"]
+    got = TensorActor(actor)(*read(data, ("observation", "desired_goal")))
+    assert torch.equal(got, expected)
+    # independently: the midpoint plus the half-width times tanh of the MLP's output
+    td = data.select("observation", "desired_goal").clone()
+    for module in actor.module[:3]:
+        td = module(td)
+    mid, half = (low + high) / 2, (high - low) / 2
+    torch.testing.assert_close(got, mid + half * td["action_param"].tanh())
+
+
+def test_tensor_critic_is_the_sequential_critic_bit_for_bit():
+    class Env:  # what make_critic reads of an env: max_u = 1.5 (the critic reads a / 1.5)
+        action_spec_unbatched = Bounded(-1.5, 1.5, shape=(2,))
+
+    cfg = OmegaConf.create({"network": {"hidden": [16, 16]}})
+    critic = agent.make_critic(cfg, Env(), normalizers(), torch.device("cpu"))
+    data = batch()
+    expected = critic(data.select("observation", "desired_goal", "action").clone())
+    tensor_critic = TensorCritic(critic)
+    assert tensor_critic.in_keys == ("observation", "desired_goal", "action")
+    got = tensor_critic(*read(data, tensor_critic.in_keys))
+    assert torch.equal(got, expected["state_action_value"]) and got.shape == (32, 1)
+
+
+def test_read_detaches_and_reads_the_next_step():
+    data = batch()
+    data["observation"] = data["observation"].requires_grad_()
+    obs, goal = read(data, ("observation", "desired_goal"), next_step=True)
+    assert torch.equal(obs, data["next", "observation"]) and not obs.requires_grad
+    (now,) = read(data, ("observation",))
+    assert torch.equal(now, data["observation"]) and not now.requires_grad
+
+
+def test_another_layout_is_refused_naming_what_it_found():
+    norms = normalizers()
+    actor = actor_of(Bounded(-1.0, 1.0, shape=(2,)), norms)
+    longer = TensorDictSequential(
+        *actor.module, TensorDictModule(torch.nn.Identity(), ["action"], ["x"])
+    )
+    with pytest.raises(
+        TypeError, match=r"the actor is not agent.py's layout .*got \[TensorDictModule, "
+    ):
+        TensorActor(longer)
+    with pytest.raises(TypeError, match="the critic is not agent.py's layout"):
+        TensorCritic(actor)  # an actor is not a critic
+    clamped = actor_of(Bounded(-1.0, 1.0, shape=(2,)), norms)
+    clamped.module[3].clamp = True
+    with pytest.raises(TypeError, match="TanhModule is not agent.py's"):
+        TensorActor(clamped)
