@@ -39,15 +39,15 @@ class TensorActor:
             raise TypeError("tensor_networks: the actor's MLP or TanhModule is not agent.py's.")
         self.in_keys = (obs.in_keys[0], goal.in_keys[0])
         self.out_key = tanh.out_keys[0]
-        self._obs, self._goal, self._mlp = obs.module, goal.module, mlp.module
-        self._low = getattr(tanh, f"{self.out_key}_low")
-        self._high = getattr(tanh, f"{self.out_key}_high")
+        self._obs, self._goal, self._mlp, self._tanh = obs.module, goal.module, mlp.module, tanh
+        self._bounds = f"{self.out_key}_low", f"{self.out_key}_high"  # read per call, as TanhModule
         self._rescale = bool(tanh.non_trivial)  # TanhModule tests the dict: always rescales
 
     def __call__(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         action = self._mlp(self._obs(obs), self._goal(goal)).tanh()
         if self._rescale:
-            action = self._low + (self._high - self._low) * (action + 1) / 2
+            low, high = (getattr(self._tanh, name) for name in self._bounds)
+            action = low + (high - low) * (action + 1) / 2
         return action
 
 
@@ -77,4 +77,13 @@ class TensorCritic:
 def read(batch: TensorDictBase, keys: tuple, *, next_step: bool = False) -> list[torch.Tensor]:
     """``batch[key]`` (or ``batch["next", key]``) for each of ``keys``, detached (as
     ``DDPGLoss`` detaches its inputs: a batch that carries a graph does not train through it)."""
-    return [batch.get(("next", key) if next_step else key).detach() for key in keys]
+    values = [batch.get(("next", key) if next_step else key) for key in keys]
+    missing = [key for key, value in zip(keys, values, strict=True) if value is None]
+    if missing:
+        where = 'batch["next"]' if next_step else "batch"
+        raise KeyError(  # no single quotes: KeyError shows the repr of its message
+            f"the DDPG loss reads {', '.join(keys)} from {where}: {', '.join(missing)} missing "
+            "(the replay buffer stores what the collector returns: check the observation keys "
+            "of the env)"
+        )
+    return [value.detach() for value in values]

@@ -135,12 +135,21 @@ def test_bf16_precision_runs_every_matmul_of_the_update_in_bf16_and_keeps_fp32_w
 
 
 def test_compiled_ddpg_update_trains_the_nets_as_the_eager_update():
+    from torch._dynamo.utils import counters
+
     (eager, compiled), batch = learners_on_one_batch("ddpg", [], ["compile=true"])
+    assert compiled._rule is not learners.ddpg_update and eager._rule is learners.ddpg_update
     initial = {k: v.clone() for k, v in eager.loss_module.state_dict().items()}
+    graphs = counters["stats"]["unique_graphs"]
+    eager.update(batch.clone(), 0)
+    assert counters["stats"]["unique_graphs"] == graphs  # eager compiles nothing
+    eager.loss_module.load_state_dict(initial)  # back to the initial nets
+    eager.optimizer.load_state_dict(compiled.optimizer.state_dict())  # fresh Adam state
     for learner in (eager, compiled):
         for step in range(3):
             metrics, abs_td = learner.update(batch.clone(), step)
         learner.last = metrics, abs_td
+    assert counters["stats"]["unique_graphs"] > graphs  # the compiled rule made graphs
     trained, trained_c = eager.loss_module.state_dict(), compiled.loss_module.state_dict()
     assert trained.keys() == trained_c.keys()  # the checkpoint's layout does not change
     for key in trained:

@@ -155,8 +155,9 @@ def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler,
 
 
 def test_compiled_bf16_run_trains_with_per_and_resumes_eager(tmp_path):
-    """``compile=true precision=bf16`` end to end (PER: its priorities come back as float32),
-    and its checkpoint resumes with ``compile=false`` (the state dict is the eager one's)."""
+    """``compile=true precision=bf16`` end to end with PER (its priorities are the learner's
+    float32 |δ|: ``test_algos.py``), and its checkpoint resumes with ``compile=false`` (the
+    state dict is the eager one's)."""
     run_dir = tmp_path / "run"
     first = run(
         "env=fetch_reach",

@@ -95,6 +95,20 @@ def test_read_detaches_and_reads_the_next_step():
     assert torch.equal(obs, data["next", "observation"]) and not obs.requires_grad
     (now,) = read(data, ("observation",))
     assert torch.equal(now, data["observation"]) and not now.requires_grad
+    del data["next", "desired_goal"]
+    with pytest.raises(KeyError, match=r"from batch\[.next.\]: desired_goal missing"):
+        read(data, ("observation", "desired_goal"), next_step=True)
+
+
+def test_tensor_actor_reads_the_bounds_the_tanh_module_holds_now():
+    """A moved or cast actor (new buffer tensors) is seen without rebuilding the path."""
+    actor = actor_of(Bounded(-2.0, 3.0, shape=(2,)), normalizers())
+    path = TensorActor(actor)
+    actor.double()
+    data = batch().apply(lambda x: x.double())
+    expected = actor(data.select("observation", "desired_goal").clone())["action"]
+    got = path(*read(data, ("observation", "desired_goal")))
+    assert got.dtype == torch.float64 and torch.equal(got, expected)
 
 
 def test_another_layout_is_refused_naming_what_it_found():
