@@ -296,8 +296,9 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
 
     ``loss_value`` and ``loss_actor`` run the same steps as ``DDPGLoss``'s on networks bound to
     their parameters for good (:func:`bind_params`) instead of swapping the parameters in and
-    out on every call (5 % of an update at 1 thread here, 10 % at 2: ``update_paths.py``);
-    ``tests/test_recipe.py`` checks them against ``DDPGLoss``'s own, bit for bit.
+    out on every call (5 % of an update at 1 thread here, 10 % at 2: ``update_paths.py``), and
+    call those networks as functions of tensors (:mod:`tensor_networks`: no ``TensorDictModule``
+    dispatch); ``tests/test_recipe.py`` checks them against ``DDPGLoss``'s own, bit for bit.
 
     Output keys: those of ``DDPGLoss`` plus ``action_penalty`` (the penalty before its
     factor; no ``loss_`` prefix: summing every ``loss_*`` key, TorchRL's idiom, counts it once).
@@ -313,7 +314,8 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
 
     def _bind(self) -> None:
         """The four networks an update runs, each holding its parameters (not submodules: the
-        state dict stays ``DDPGLoss``'s). Redone after ``to()`` and ``load_state_dict``; moving
+        state dict stays ``DDPGLoss``'s), and their tensor functions (``_paths``), which the
+        losses call. Redone after ``to()`` and ``load_state_dict``; moving
         the loss alone leaves the actor and critic modules (the collectors' policy, the
         normalisers' updates) behind, as with ``DDPGLoss``: build the networks on the device."""
         bound = self.__dict__

@@ -1,7 +1,8 @@
 """The learner of ``ddpg_her_ebp.py`` for each ``algo``: DDPG (``agent.py``), TD3
 (``agent_td3.py``) or SAC (``agent_sac.py``), and the update rule each applies to a relabeled
 batch. Every rule returns the same things: the logged means and ``|δ|`` per row (PER's new
-priorities). ``compile`` and ``precision`` apply to the rules here (docs/recipe.md, Speed)."""
+priorities). ``compile`` and ``precision`` apply to the rules here (docs/recipe.md, Compile
+and precision)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The recipe's actor and critic (``agent.make_actor``, ``agent.make_critic``) as functions of
 tensors, for the DDPG loss's hot path: the same modules, parameters and operations, without
 the four ``TensorDictModule`` dispatches of each ``TensorDictSequential`` call (≈ 0.2 ms a
-network call here, five calls an update: docs/benchmarks.md, Update speed options).
+network call here, five calls an update: docs/benchmarks.md, The tensor path).
 
 The collectors, the checkpoints and every other user keep the ``TensorDictSequential``s; a
 network of another layout is refused by name, so a change to ``agent.py`` fails loudly here
