@@ -20,7 +20,7 @@ import pytest
         (socket.AF_UNIX, "/tmp/ray/session/sockets/raylet", True),
         # non-loopback destinations, all from the ranges reserved for documentation (never
         # routed): a private-range or public address is refused by the same test
-        (socket.AF_INET, ("192.0.2.2", 6379), False),  # this host's own interface address
+        (socket.AF_INET, ("192.0.2.2", 6379), False),  # a Ray port on a non-loopback host
         (socket.AF_INET, ("198.51.100.7", 80), False),
         (socket.AF_INET, ("203.0.113.5", 53), False),
         (socket.AF_INET6, ("2001:db8::1", 80, 0, 0), False),
@@ -47,7 +47,10 @@ def test_a_foreign_connect_is_refused_unsent_and_recorded(monkeypatch):
 
 def test_the_guard_is_installed_on_every_socket():
     assert hasattr(socket.socket.connect, "real") and hasattr(socket.socket.connect_ex, "real")
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:  # UDP: connect sends nothing
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.close()  # a closed socket: without the guard, connect fails (EBADF) and sends nothing
+    for connect in (sock.connect, sock.connect_ex):
         with pytest.raises(conftest.ForeignAddressError):
-            sock.connect(("203.0.113.5", 9))
+            connect(("203.0.113.5", 9))
+    assert conftest.FOREIGN_CONNECTIONS == ["('203.0.113.5', 9)"] * 2
     conftest.FOREIGN_CONNECTIONS.clear()
