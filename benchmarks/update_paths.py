@@ -1,7 +1,7 @@
 """One DDPG update five ways, interleaved in one process: the recipe's ``HERDDPGLoss`` on its
 bound networks, the same with ``compile=true`` and with ``precision=bf16``, the same loss
-through ``DDPGLoss``'s per-call parameter swaps (the path before ``agent.bind_params``), and the
-bare-PyTorch update of ``bare_ddpg_her.py``.
+through ``DDPGLoss``'s per-call parameter swaps (the path before
+``tensor_networks.bind_params``), and the bare-PyTorch update of ``bare_ddpg_her.py``.
 
 Usage::
 

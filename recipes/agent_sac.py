@@ -1,19 +1,12 @@
 """SAC + HER (``algo=sac``): TorchRL's ``SACLoss`` (v2: twin critics, no value network) with a
-tanh-Gaussian actor and automatic entropy tuning, the normalisers and PER weighting of
-``agent.py`` (``docs/recipe.md``, Algorithms)."""
+tanh-Gaussian actor and automatic entropy tuning, the normalisers of ``agent.py`` and the PER
+weighting of ``losses.py`` (``docs/recipe.md``, Algorithms)."""
 
 from __future__ import annotations
 
 import torch
-from agent import (
-    HERLossMixin,
-    make_critic,
-    make_exploration,
-    make_loss_optimizer,
-    make_mlp,
-    make_normalizers,
-    normalize_modules,
-)
+from agent import make_critic, make_exploration, make_mlp, make_normalizers, normalize_modules
+from losses import HERLossMixin, make_loss_optimizer
 from omegaconf import DictConfig
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torchrl.envs import TransformedEnv
@@ -23,7 +16,7 @@ from torchrl.objectives import SACLoss
 
 class HERSACLoss(HERLossMixin, SACLoss):
     """``SACLoss`` (v2) with the squared-error critic loss (``loss_function="l2"``) and PER's
-    importance weights on the critics only, as ``mean(w·δ²)`` (:class:`agent.HERLossMixin`);
+    importance weights on the critics only, as ``mean(w·δ²)`` (:class:`losses.HERLossMixin`);
     the actor and the temperature losses ignore them.
 
     No target clip: the soft value ``min Q' − α·log π`` holds an entropy bonus of either sign,

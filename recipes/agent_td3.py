@@ -1,12 +1,13 @@
-"""TD3 + HER (``algo=td3``): TorchRL's ``TD3Loss`` with the HER baselines' tricks of
-``agent.py`` (normalisers inside the networks, shared with the targets; the target clip to
+"""TD3 + HER (``algo=td3``): TorchRL's ``TD3Loss`` with the HER baselines' tricks of ``agent.py``
+and ``losses.py`` (normalisers inside the networks, shared with the targets; the target clip to
 ``[-1/(1-γ), 0]``; the action penalty; PER weights on the critics only), twin critics, target
 smoothing noise and delayed actor updates (``docs/recipe.md``, Algorithms)."""
 
 from __future__ import annotations
 
 import torch
-from agent import HERLossMixin, make_agent, make_loss_optimizer, max_action
+from agent import make_agent, max_action
+from losses import HERLossMixin, make_loss_optimizer
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl.envs import TransformedEnv
@@ -16,7 +17,7 @@ from torchrl.objectives import TD3Loss
 class HERTD3Loss(HERLossMixin, TD3Loss):
     """``TD3Loss`` (two critics, ``min`` of the twin targets, clipped target-policy noise) with:
 
-    1. the critic target clipped to ``[-1/(1-γ), 0]`` (:func:`agent.clipped_td0`; rewards are in
+    1. the critic target clipped to ``[-1/(1-γ), 0]`` (:func:`losses.clipped_td0`; rewards are in
        {-1, 0}, so the clip is sound for the min of the twin targets too);
     2. the actor loss ``-mean Q1(s, π(s)) + action_l2·mean((π(s)/max_u)²)``, reading the first
        critic only (``TD3Loss.actor_loss`` evaluates both and keeps the first);

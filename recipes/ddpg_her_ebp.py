@@ -14,7 +14,7 @@ worker (success = ``is_success`` at the last step), logging and a checkpoint; wi
 the workers. Workers are local
 processes or Ray actors (``workers.py``); the learner and the buffer stay in this process. The
 builders are in ``utils.py`` (env, buffer), ``learners.py`` (the algo: nets, loss, update
-rule; ``agent.py``, ``agent_td3.py``, ``agent_sac.py``) and ``checkpoints.py``;
+rule; ``agent.py``, ``losses.py``, ``agent_td3.py``, ``agent_sac.py``) and ``checkpoints.py``;
 the hyperparameters in ``config/``.
 """
 

@@ -1,4 +1,4 @@
-"""The learner of ``ddpg_her_ebp.py`` for each ``algo``: DDPG (``agent.py``), TD3
+"""The learner of ``ddpg_her_ebp.py`` for each ``algo``: DDPG (``agent.py``, ``losses.py``), TD3
 (``agent_td3.py``) or SAC (``agent_sac.py``), and the update rule each applies to a relabeled
 batch. Every rule returns the same things: the logged means and ``|δ|`` per row (PER's new
 priorities). ``compile`` and ``precision`` apply to the rules here (docs/recipe.md, Compile
@@ -10,9 +10,10 @@ import contextlib
 import dataclasses
 
 import torch
-from agent import make_agent, make_loss, make_optimizers, max_action
+from agent import make_agent, max_action
 from agent_sac import make_sac
 from agent_td3 import make_td3
+from losses import make_loss, make_optimizers
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl.envs import TransformedEnv

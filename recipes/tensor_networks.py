@@ -1,7 +1,9 @@
-"""The recipe's actor and critic (``agent.make_actor``, ``agent.make_critic``) as functions of
-tensors, for the DDPG loss's hot path: the same modules, parameters and operations, without
-the four ``TensorDictModule`` dispatches of each ``TensorDictSequential`` call (≈ 0.2 ms a
-network call here, five calls an update: docs/benchmarks.md, The tensor path).
+"""The networks of the DDPG loss's hot path: the recipe's actor and critic (``agent.make_actor``,
+``agent.make_critic``) bound to the loss's parameters for good (:func:`bind_params`, not swapped
+in per call) and called as functions of tensors (:class:`TensorActor`, :class:`TensorCritic`):
+the same modules, parameters and operations, without the four ``TensorDictModule`` dispatches of
+each ``TensorDictSequential`` call (≈ 0.2 ms a network call here, five calls an update:
+docs/benchmarks.md, The tensor path).
 
 The collectors, the checkpoints and every other user keep the ``TensorDictSequential``s; a
 network of another layout is refused by name, so a change to ``agent.py`` fails loudly here
@@ -10,9 +12,12 @@ network of another layout is refused by name, so a change to ``agent.py`` fails 
 
 from __future__ import annotations
 
+import copy
+
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
 from torchrl.modules import MLP, TanhModule, ValueOperator
 
 
@@ -87,3 +92,56 @@ def read(batch: TensorDictBase, keys: tuple, *, next_step: bool = False) -> list
             "of the env)"
         )
     return [value.detach() for value in values]
+
+
+def bind_params(module: nn.Module, params: TensorDictBase, *, trained: bool) -> nn.Module:
+    """``module`` holding exactly the tensors of ``params`` (TorchRL's functional layout): the
+    module itself where it already holds them, else a copy of it with them swapped in for good
+    (``trained=False``: a copy whose parameters never require grad, e.g. the targets). In-place
+    changes of those tensors (Adam, ``SoftUpdate``, the normaliser updates, a loaded state dict)
+    are seen by the bound module."""
+    own = TensorDict.from_module(module)
+    if set(params.keys(True, True)) == set(own.keys(True, True)) and all(
+        _same_tensor(own.get(key), value) for key, value in params.items(True, True)
+    ):
+        return module
+    unregistered = [
+        f"{name}.{key}" if name else key
+        for name, sub in module.named_modules()
+        for key, value in vars(sub).items()
+        if isinstance(value, (nn.Module, torch.Tensor)) and not key.startswith("_")
+    ]
+    if unregistered:  # a copy would freeze them (e.g. a ReadNormalizer's statistics)
+        raise ValueError(
+            f"bind_params: {type(module).__name__} holds {unregistered} outside its parameters "
+            "and buffers; a bound copy would not see their updates. Register them, or build "
+            "the critic with own_stats=True."
+        )
+    bound = copy.deepcopy(module)
+    params.to_module(bound)  # no context manager: the swap stays
+    if not trained:
+        bound.requires_grad_(False)
+        return bound
+    held = TensorDict.from_module(bound)
+    if any(_trained(p) and held.get(key) is not p for key, p in params.items(True, True)):
+        raise RuntimeError(  # the optimiser's parameters must be the ones that get the grads
+            f"bind_params: a copy of {type(module).__name__} did not take the trained parameters."
+        )
+    return bound
+
+
+def _trained(tensor: torch.Tensor) -> bool:
+    return isinstance(tensor, nn.Parameter) and tensor.requires_grad
+
+
+def _same_tensor(held: torch.Tensor, wanted: torch.Tensor) -> bool:
+    """A trained parameter must be the very object (the optimiser's); a buffer or a detached
+    tensor may be another view of the same memory."""
+    if held is wanted or _trained(held) or _trained(wanted):
+        return held is wanted
+    return (held.data_ptr(), held.shape, held.stride(), held.dtype) == (
+        wanted.data_ptr(),
+        wanted.shape,
+        wanted.stride(),
+        wanted.dtype,
+    )

@@ -1,5 +1,5 @@
 """Builders and helpers of ``ddpg_her_ebp.py``: env, replay buffer, config checks and the update
-schedule (in the layout of TorchRL's sota-implementations). The learner is in ``agent.py``, a
+schedule (in the layout of TorchRL's sota-implementations). The learner is in ``learners.py``, a
 run's state and checkpoints in ``checkpoints.py``, the collectors in ``workers.py``.
 
 Data are flat collector frames, one row per env step (keys: ``docs/DESIGN.md``); ``E`` below is

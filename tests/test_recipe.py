@@ -26,6 +26,8 @@ PLOT = ROOT / "recipes" / "plot.py"
 sys.path.insert(0, str(ROOT / "recipes"))
 import agent as recipe_agent  # noqa: E402  (recipes/agent.py)
 import checkpoints  # noqa: E402  (recipes/checkpoints.py)
+import losses as recipe_losses  # noqa: E402  (recipes/losses.py)
+import tensor_networks  # noqa: E402  (recipes/tensor_networks.py)
 import utils  # noqa: E402  (recipes/utils.py)
 from torchrl.objectives import DDPGLoss  # noqa: E402
 
@@ -469,7 +471,7 @@ def agent():
     cfg = compose("env=fetch_reach")
     env = utils.env_maker(cfg.env)()
     actor, critic, policy, normalizers = recipe_agent.make_agent(cfg, env, torch.device("cpu"))
-    loss, updater = recipe_agent.make_loss(cfg, actor, critic, 1.0)
+    loss, updater = recipe_losses.make_loss(cfg, actor, critic, 1.0)
     batch = env.rollout(50, policy, break_when_any_done=False)
     env.close()
     return cfg, actor, critic, normalizers, loss, updater, batch
@@ -582,7 +584,7 @@ def test_the_bound_networks_compute_ddpglosss_own_losses_bit_for_bit(agent):
     assert loss._actor is actor and loss._critic is critic  # the trained modules themselves
     _assert_bound_equals_functional(loss, batch)
 
-    optimizer = recipe_agent.make_optimizers(cfg, actor, critic)
+    optimizer = recipe_losses.make_optimizers(cfg, actor, critic)
     out = loss(batch.clone())
     (out["loss_actor"] + out["loss_value"]).backward()
     optimizer.step()
@@ -592,7 +594,7 @@ def test_the_bound_networks_compute_ddpglosss_own_losses_bit_for_bit(agent):
     _assert_bound_equals_functional(loss, batch)
 
     env = utils.env_maker(cfg.env)()
-    other = recipe_agent.make_loss(cfg, *recipe_agent.make_agent(cfg, env, "cpu")[:2], 1.0)[0]
+    other = recipe_losses.make_loss(cfg, *recipe_agent.make_agent(cfg, env, "cpu")[:2], 1.0)[0]
     env.close()
     with torch.no_grad():
         for p in other.parameters():
@@ -777,11 +779,11 @@ def test_energy_td_correlation_is_logged_on_request(tmp_path):
     cfg = OmegaConf.load(run_dir / "config.yaml")
     env = utils.env_maker(cfg.env)()
     actor, critic, _, _ = recipe_agent.make_agent(cfg, env, torch.device("cpu"))
-    loss, _ = recipe_agent.make_loss(cfg, actor, critic, recipe_agent.max_action(env))
+    loss, _ = recipe_losses.make_loss(cfg, actor, critic, recipe_agent.max_action(env))
     env.close()
     rb = utils.make_replay_buffer(cfg, utils.make_reward_fn(cfg.env))
     checkpoints.load_checkpoint(
-        run_dir, checkpoint(run_dir), loss, recipe_agent.make_optimizers(cfg, actor, critic), rb
+        run_dir, checkpoint(run_dir), loss, recipe_losses.make_optimizers(cfg, actor, critic), rb
     )
     draw = torch.Generator().manual_seed(cfg.seed + 1)  # the recipe's draw at epoch 2
     again = energy_td_correlation(
@@ -800,15 +802,15 @@ def test_bind_params_of_a_module_holding_other_tensors_trains_the_given_paramete
 
     _, actor, *_, loss, _, batch = agent
     stranger = copy.deepcopy(actor)
-    bound = recipe_agent.bind_params(stranger, loss.actor_network_params, trained=True)
+    bound = tensor_networks.bind_params(stranger, loss.actor_network_params, trained=True)
     assert bound is not stranger
     bound(batch.select("observation", "desired_goal").clone())["action"].sum().backward()
     trained = [p for p in loss.actor_network_params.values(True, True) if p.requires_grad]
     assert trained and all(p.grad is not None and p.grad.abs().sum() > 0 for p in trained)
     assert all(p.grad is None for p in stranger.parameters())
-    fixed = recipe_agent.bind_params(stranger, loss.target_actor_network_params, trained=False)
+    fixed = tensor_networks.bind_params(stranger, loss.target_actor_network_params, trained=False)
     assert not any(p.requires_grad for p in fixed.parameters())
-    assert recipe_agent.bind_params(actor, loss.actor_network_params, trained=True) is actor
+    assert tensor_networks.bind_params(actor, loss.actor_network_params, trained=True) is actor
 
 
 def test_a_critic_reading_anothers_normalisers_is_refused_by_the_ddpg_loss():
@@ -819,4 +821,4 @@ def test_a_critic_reading_anothers_normalisers_is_refused_by_the_ddpg_loss():
     actor, critic, _, _ = recipe_agent.make_agent(cfg, env, torch.device("cpu"), own_stats=False)
     env.close()
     with pytest.raises(ValueError, match=r"outside its parameters and buffers.*own_stats=True"):
-        recipe_agent.make_loss(cfg, actor, critic, 1.0)
+        recipe_losses.make_loss(cfg, actor, critic, 1.0)
