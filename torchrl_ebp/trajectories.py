@@ -178,32 +178,57 @@ class TrajectoryIndex:
         Returns:
             :class:`WriteResult`.
         """
-        n = slots.numel()
         d = self.device
         slots = slots.to(d)
         removed = self.invalidate(slots)
-        if n == 0:
+        if slots.numel() == 0:
             return WriteResult(torch.zeros(0, dtype=torch.long, device=d), removed)
-        done = done.to(d)
-        # a segment: rows of one id up to and including a done
+        slots, done, key, order, start = self._segments(slots, done.to(d), key)
+        seg_len = torch.diff(start, append=start.new_full((1,), slots.numel()))
+        last = start + seg_len - 1
+        record, fresh = self._segment_records(key, start)
+        if lost_prefix:
+            self.valid[record[0]] = False
+        self._place(record, start, seg_len, slots, fresh)
+        if energy is not None:
+            # energy is in the written order, ``last`` in the grouped one
+            at = last if order is None else order.index_select(0, last)
+            self.energy.index_copy_(0, record, energy.to(d, torch.float64).index_select(0, at))
+
+        closed = record[done.index_select(0, last)]
+        self.open.index_fill_(0, closed, False)
+        self._n_open -= closed.numel()
+        if fresh and not lost_prefix:  # new records are intact
+            return WriteResult(closed, removed)
+        intact = self.valid.index_select(0, closed)
+        self._release(closed[~intact])
+        return WriteResult(closed[intact], removed)
+
+    def _segments(self, slots, done, key):
+        """Splits a write into segments, the rows of one id up to and including a done.
+
+        Returns ``slots, done, key`` grouped by id (time order kept within an id; ``key`` is
+        ``None`` for one stream, which is not reordered), the ``order`` that grouped them
+        (``None`` for a stream) and ``start`` ``[S]``, the first row of each segment.
+        """
         if key is None:
             order = None
             boundary = torch.cat((self._true, done[:-1]))
         else:
-            # group rows by trajectory id, keeping the written (time) order within a group
-            key, order = torch.sort(key.to(d), stable=True)
+            key, order = torch.sort(key.to(self.device), stable=True)
             slots, done = slots.index_select(0, order), done.index_select(0, order)
             boundary = torch.cat((self._true, (key[1:] != key[:-1]).logical_or_(done[:-1])))
-        start = boundary.nonzero().view(-1)  # [S]
-        seg_len = torch.diff(start, append=start.new_full((1,), n))
-        last = start + seg_len - 1
-        S = start.numel()
+        return slots, done, key, order, boundary.nonzero().view(-1)
 
+    def _segment_records(self, key, start) -> tuple[torch.Tensor, bool]:
+        """``[S]`` long: the record each segment writes to, an open one it continues or a new
+        (emptied, open, valid) one; and whether every segment got a new record."""
+        S = start.numel()
         if self._n_open:
             # only the first segment of an id can continue an open record with that id
             if key is None:
                 seg_key = torch.zeros_like(start)
-                first = torch.zeros_like(boundary[:S])
+                first = torch.zeros(S, dtype=torch.bool, device=self.device)
                 first[0] = True
             else:
                 seg_key = key.index_select(0, start)
@@ -214,26 +239,26 @@ class TrajectoryIndex:
         else:
             fresh = True
         if fresh:  # every segment starts a record
-            record = self._allocate(S)
+            record = rows = self._allocate(S)
             if key is None:
-                self.key.index_fill_(0, record, 0)
+                self.key.index_fill_(0, rows, 0)
             else:
-                self.key.index_copy_(0, record, key.index_select(0, start))
-            rows = record
-        elif new.numel():
-            rows = self._allocate(new.numel())
+                self.key.index_copy_(0, rows, key.index_select(0, start))
+        else:
+            rows = self._allocate(new.numel()) if new.numel() else record[:0]
             record[new] = rows
             self.key.index_copy_(0, rows, seg_key.index_select(0, new))
-        else:
-            rows = record[:0]
         if rows.numel():
             self.length.index_fill_(0, rows, 0)
             self.open.index_fill_(0, rows, True)
             self.valid.index_fill_(0, rows, True)
-        if lost_prefix:
-            self.valid[record[0]] = False
+            self._n_open += rows.numel()
+        return record, fresh
 
-        # step of each row within its record: its position in the write, shifted per segment
+    def _place(self, record, start, seg_len, slots, fresh: bool) -> None:
+        """Appends each segment's ``slots`` to its record: the step of each row is its position
+        in the write, shifted per segment (by the record's length where it continues one)."""
+        n, d = slots.numel(), self.device
         row = record.repeat_interleave(seg_len, output_size=n)
         if fresh:
             end = seg_len
@@ -249,19 +274,6 @@ class TrajectoryIndex:
         self.slot_record.index_copy_(0, slots, row)
         self.slot_step.index_copy_(0, slots, step)
         self.length.index_copy_(0, record, end)
-        if energy is not None:
-            # energy is in the written order, ``last`` in the grouped one
-            at = last if order is None else order.index_select(0, last)
-            self.energy.index_copy_(0, record, energy.to(d, torch.float64).index_select(0, at))
-
-        closed = record[done.index_select(0, last)]
-        self.open.index_fill_(0, closed, False)
-        self._n_open += rows.numel() - closed.numel()
-        if fresh and not lost_prefix:  # new records are intact
-            return WriteResult(closed, removed)
-        intact = self.valid.index_select(0, closed)
-        self._release(closed[~intact])
-        return WriteResult(closed[intact], removed)
 
     def _continued_records(self, seg_key: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
         """``[S]`` long: the open record each segment continues, ``-1`` for a new one.
