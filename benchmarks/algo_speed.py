@@ -10,7 +10,11 @@ Each run is ``recipes/ddpg_her_ebp.py env=ENV algo=A epochs=1`` in a fresh tempo
 its ``time/wall`` (collection, updates, test episodes, logging and the checkpoint) is the
 epoch's seconds, and ``time/env_steps_per_s`` and ``time/updates_per_s`` its parts. Medians over
 ``--rounds``; the rounds alternate the algos so that a change of load hits them alike. Stop
-other work first: the load average is recorded. Details: docs/benchmarks.md.
+other work first: the load average is recorded.
+
+Beside the times, the arithmetic: the matrix-multiply FLOPs of one update of each algo (forward
+and backward, counted at the dispatcher on a batch of the recipe's buffer; TD3's averaged over
+its actor delay), which no machine changes. Details: docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -27,7 +31,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
+import torch  # noqa: E402
 from machine import machine_info, output_dir  # noqa: E402
+from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
 
 ALGOS = ("ddpg", "td3", "sac")
 TARGET_SAC_VS_DDPG = 1.5  # issue 18: SAC's s/epoch at most 1.5 × DDPG's
@@ -51,6 +57,52 @@ def one_epoch(algo: str, overrides: list[str]) -> dict:
             "env_steps_per_s": last(run_dir, "time/env_steps_per_s"),
             "updates_per_s": last(run_dir, "time/updates_per_s"),
         }
+
+
+class MatmulFlops(TorchDispatchMode):
+    """Counts ``2·m·n·k`` FLOPs (times the batch of a ``bmm``) of every matrix multiply run
+    under it, forward and backward: ``linear`` reaches the dispatcher as ``addmm``/``mm``,
+    ``vmap``'s stacked critics as ``bmm``. (``torch.utils.flop_counter`` walks the module tree,
+    which a TensorDict module breaks.)"""
+
+    OPS = ("mm", "addmm", "bmm", "baddbmm")
+
+    def __init__(self):
+        super().__init__()
+        self.flops = 0
+        self._ops = {getattr(torch.ops.aten, name): name for name in self.OPS}
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = self._ops.get(func.overloadpacket)
+        if name is not None:
+            a, b = args[1:3] if name in ("addmm", "baddbmm") else args[:2]
+            batch = a.shape[0] if a.ndim == 3 else 1
+            self.flops += 2 * batch * a.shape[-2] * a.shape[-1] * b.shape[-1]
+        return func(*args, **(kwargs or {}))
+
+
+def update_flops(quick: bool, env: str) -> dict:
+    """Matmul FLOPs of one update per algo, on a batch of the recipe's buffer after a cycle."""
+    from overhead_arms import FULL, QUICK, RecipeArm
+
+    flops = {}
+    for algo in ALGOS:
+        sched = dict(QUICK) if quick else dict(FULL, env=env)
+        arm = RecipeArm("ebp", sched | {"algo": algo, "threads": 1}, seed=1)
+        try:
+            arm.cycle(timed=False)
+            batch, counts = arm.rb.sample(), []
+            for step in range(arm.learner.policy_delay):  # TD3: with and without its actor
+                with MatmulFlops() as counter:
+                    arm.learner.update(batch, step)
+                counts.append(counter.flops)
+        finally:
+            arm.close()
+        flops[algo] = {"matmul_flops_per_update": statistics.mean(counts), "batch_size": len(batch)}
+    for algo in ALGOS:
+        ratio = flops[algo]["matmul_flops_per_update"] / flops["ddpg"]["matmul_flops_per_update"]
+        flops[algo]["vs_ddpg"] = ratio
+    return flops
 
 
 def main() -> None:
@@ -82,10 +134,12 @@ def main() -> None:
     for algo in ALGOS:
         results[algo]["s_per_epoch_vs_ddpg"] = results[algo]["s_per_epoch"] / ddpg
     ratio = results["sac"]["s_per_epoch_vs_ddpg"]
+    flops = update_flops(args.quick, args.env)
     report = {
         "meta": machine_info()
         | {"quick": args.quick, "overrides": overrides, "load_avg_before": load_before},
         "results": results,
+        "update_flops": flops,
         "targets": [
             {
                 "name": "sac_s_per_epoch_vs_ddpg",
@@ -101,7 +155,9 @@ def main() -> None:
         r = results[algo]
         print(
             f"{algo}: {r['s_per_epoch']:.1f} s/epoch ({r['s_per_epoch_vs_ddpg']:.2f}x ddpg), "
-            f"{r['env_steps_per_s']:.0f} env steps/s, {r['updates_per_s']:.0f} updates/s"
+            f"{r['env_steps_per_s']:.0f} env steps/s, {r['updates_per_s']:.0f} updates/s, "
+            f"{flops[algo]['matmul_flops_per_update'] / 1e6:.1f} MFLOP an update "
+            f"({flops[algo]['vs_ddpg']:.2f}x ddpg)"
         )
     print(f"wrote {out_dir / 'algo_speed.json'}")
 

@@ -43,6 +43,7 @@ FULL = dict(
     threads="auto",
     workers=1,
     compile=False,
+    algo="ddpg",
 )
 QUICK = dict(
     env="fetch_reach",
@@ -57,6 +58,7 @@ QUICK = dict(
     threads=1,
     workers=1,
     compile=False,
+    algo="ddpg",
 )
 
 
@@ -70,7 +72,7 @@ def recipe_config(sampler: str, sched: dict, seed: int):
 
     ``sched`` counts episodes per cycle, test episodes and updates in all; with ``workers`` > 1
     the recipe splits them over its workers (``collector.split_cycle=true``): the one-worker
-    schedule, collected by parallel processes. ``compile``: the recipe's ``compile`` key.
+    schedule, collected by parallel processes. ``compile``, ``algo``: the recipe's keys.
     """
     overrides = [
         f"env={sched['env']}",
@@ -81,6 +83,7 @@ def recipe_config(sampler: str, sched: dict, seed: int):
         f"collector.num_workers={sched['workers']}",
         "collector.split_cycle=true",
         f"compile={sched['compile']}",
+        f"algo={sched['algo']}",
         f"epochs={sched['epochs']}",
         f"cycles={sched['cycles']}",
         f"episodes_per_cycle={sched['episodes_per_cycle']}",

@@ -233,6 +233,23 @@ def test_algo_speed_quick_writes_its_schema(tmp_path):
         assert len(record["rounds"]) == 1
     assert report["targets"][0]["name"] == "sac_s_per_epoch_vs_ddpg"
     assert report["targets"][0]["status"] in {"PASS", "MISS"}
+    # DDPG's matmul FLOPs, worked out by hand for FetchReach (obs 10, goal 3, action 4) and the
+    # recipe's 256x3 nets. An MLP of widths d0..d4 takes F = sum d_i*d_(i+1) multiply-adds a
+    # row forward; its weight gradients take F again, its input gradients F - d0*d1 (none for
+    # data inputs) or F (when the input is an action that needs a gradient). An update runs the
+    # critic 3 times and the actor twice forward; backward, the critic's loss gives the critic
+    # F + (F - c0*h), the actor's loss the detached critic F (input gradients only) and the
+    # actor F + (F - a0*h). So 2*B*(6*Fc + 4*Fa - h*(c0 + a0)) FLOPs.
+    flops = report["update_flops"]
+    h, a0, c0 = 256, 10 + 3, 10 + 3 + 4
+    fa, fc = a0 * h + 2 * h * h + h * 4, c0 * h + 2 * h * h + h * 1
+    batch = flops["ddpg"]["batch_size"]
+    assert batch == 32
+    assert flops["ddpg"]["matmul_flops_per_update"] == 2 * batch * (6 * fc + 4 * fa - h * (c0 + a0))
+    assert flops["ddpg"]["vs_ddpg"] == 1.0
+    # SAC runs two critics where DDPG runs one (and no target actor): more arithmetic; TD3's
+    # twin critics with the actor every 2nd update: more than DDPG, less than SAC
+    assert 1.0 < flops["td3"]["vs_ddpg"] < flops["sac"]["vs_ddpg"] < 2.0
 
 
 def test_update_paths_quick_writes_its_schema(tmp_path):

@@ -82,11 +82,14 @@ def test_storage_privates_behave_as_the_package_uses_them():
 
 def test_the_recipes_private_uses_exist():
     """recipes/: the loss internals HERDDPGLoss overrides or reads, the Ray constant the
-    loopback start patches, gymnasium's wrapped env."""
+    loopback start patches, gymnasium's wrapped env; the dispatch mode the counters use."""
     from torchrl.objectives import DDPGLoss
 
     for name in ("_reduce_loss", "_forward_value_estimator_keys", "_cached_detached_value_params"):
         assert hasattr(DDPGLoss, name), f"DDPGLoss.{name} is gone"
+    from torch.utils import _python_dispatch  # the FLOP and dtype counters (algo_speed, tests)
+
+    assert hasattr(_python_dispatch, "TorchDispatchMode"), "TorchDispatchMode moved"
     ray = pytest.importorskip("ray")
     from ray._private import ray_constants
 
