@@ -62,8 +62,8 @@ def one_epoch(algo: str, overrides: list[str]) -> dict:
 class MatmulFlops(TorchDispatchMode):
     """Counts ``2·m·n·k`` FLOPs (times the batch of a ``bmm``) of every matrix multiply run
     under it, forward and backward: ``linear`` reaches the dispatcher as ``addmm``/``mm``,
-    ``vmap``'s stacked critics as ``bmm``. (``torch.utils.flop_counter`` walks the module tree,
-    which a TensorDict module breaks.)"""
+    ``vmap``'s stacked critics as ``bmm``. (``torch.utils.flop_counter.FlopCounterMode`` also
+    tracks the modules it runs, and its tracker fails on the losses' TensorDict parameters.)"""
 
     OPS = ("mm", "addmm", "bmm", "baddbmm")
 

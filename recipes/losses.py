@@ -76,7 +76,7 @@ def clipped_td0(gamma: float, value_network) -> ClippedTD0Estimator:
 
 
 class HERDDPGLoss(HERLossMixin, DDPGLoss):
-    """``DDPGLoss`` with the three differences of the DDPG in the HER baselines.
+    """``DDPGLoss`` with the four differences of the DDPG in the HER baselines.
 
     1. The critic target is clipped to ``[-1/(1-γ), 0]``: :meth:`make_value_estimator` installs
        a :class:`ClippedTD0Estimator` (still called as ``loss.make_value_estimator(gamma=γ)``).

@@ -82,15 +82,20 @@ def test_storage_privates_behave_as_the_package_uses_them():
 
 def test_the_recipes_private_uses_exist():
     """recipes/: the loss internals HERDDPGLoss overrides or reads, the Ray constant the
-    loopback start patches, gymnasium's wrapped env; the dispatch mode the counters use."""
+    loopback start patches, gymnasium's wrapped env."""
     from torchrl.objectives import DDPGLoss
 
     for name in ("_reduce_loss", "_forward_value_estimator_keys", "_cached_detached_value_params"):
         assert hasattr(DDPGLoss, name), f"DDPGLoss.{name} is gone"
-    from torch.utils import _python_dispatch  # the FLOP and dtype counters (algo_speed, tests)
-
-    assert hasattr(_python_dispatch, "TorchDispatchMode"), "TorchDispatchMode moved"
     ray = pytest.importorskip("ray")
     from ray._private import ray_constants
 
     assert hasattr(ray_constants, "ENABLE_RAY_CLUSTER"), ray.__version__
+
+
+def test_the_dispatch_mode_of_the_counters_exists():
+    """benchmarks/algo_speed.py (matmul FLOPs) and tests/test_algos.py (matmul dtypes) count
+    ops with torch's private ``TorchDispatchMode``."""
+    from torch.utils import _python_dispatch
+
+    assert hasattr(_python_dispatch, "TorchDispatchMode"), "torch moved TorchDispatchMode"

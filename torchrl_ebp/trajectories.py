@@ -204,7 +204,9 @@ class TrajectoryIndex:
         self._release(closed[~intact])
         return WriteResult(closed[intact], removed)
 
-    def _segments(self, slots, done, key):
+    def _segments(
+        self, slots: torch.Tensor, done: torch.Tensor, key: torch.Tensor | None
+    ) -> tuple:
         """Splits a write into segments, the rows of one id up to and including a done.
 
         Returns ``slots, done, key`` grouped by id (time order kept within an id; ``key`` is
@@ -220,7 +222,9 @@ class TrajectoryIndex:
             boundary = torch.cat((self._true, (key[1:] != key[:-1]).logical_or_(done[:-1])))
         return slots, done, key, order, boundary.nonzero().view(-1)
 
-    def _segment_records(self, key, start) -> tuple[torch.Tensor, bool]:
+    def _segment_records(
+        self, key: torch.Tensor | None, start: torch.Tensor
+    ) -> tuple[torch.Tensor, bool]:
         """``[S]`` long: the record each segment writes to, an open one it continues or a new
         (emptied, open, valid) one; and whether every segment got a new record."""
         S = start.numel()
@@ -244,10 +248,12 @@ class TrajectoryIndex:
                 self.key.index_fill_(0, rows, 0)
             else:
                 self.key.index_copy_(0, rows, key.index_select(0, start))
-        else:
-            rows = self._allocate(new.numel()) if new.numel() else record[:0]
+        elif new.numel():
+            rows = self._allocate(new.numel())
             record[new] = rows
             self.key.index_copy_(0, rows, seg_key.index_select(0, new))
+        else:
+            rows = record[:0]
         if rows.numel():
             self.length.index_fill_(0, rows, 0)
             self.open.index_fill_(0, rows, True)
@@ -255,7 +261,14 @@ class TrajectoryIndex:
             self._n_open += rows.numel()
         return record, fresh
 
-    def _place(self, record, start, seg_len, slots, fresh: bool) -> None:
+    def _place(
+        self,
+        record: torch.Tensor,
+        start: torch.Tensor,
+        seg_len: torch.Tensor,
+        slots: torch.Tensor,
+        fresh: bool,
+    ) -> None:
         """Appends each segment's ``slots`` to its record: the step of each row is its position
         in the write, shifted per segment (by the record's length where it continues one)."""
         n, d = slots.numel(), self.device
