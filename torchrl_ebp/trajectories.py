@@ -204,9 +204,7 @@ class TrajectoryIndex:
         self._release(closed[~intact])
         return WriteResult(closed[intact], removed)
 
-    def _segments(
-        self, slots: torch.Tensor, done: torch.Tensor, key: torch.Tensor | None
-    ) -> tuple:
+    def _segments(self, slots: torch.Tensor, done: torch.Tensor, key: torch.Tensor | None) -> tuple:
         """Splits a write into segments, the rows of one id up to and including a done.
 
         Returns ``slots, done, key`` grouped by id (time order kept within an id; ``key`` is
