@@ -247,8 +247,13 @@ def test_algo_speed_quick_writes_its_schema(tmp_path):
     assert batch == 32
     assert flops["ddpg"]["matmul_flops_per_update"] == 2 * batch * (6 * fc + 4 * fa - h * (c0 + a0))
     assert flops["ddpg"]["vs_ddpg"] == 1.0
-    # SAC runs two critics where DDPG runs one (and no target actor): more arithmetic; TD3's
-    # twin critics with the actor every 2nd update: more than DDPG, less than SAC
+    # SAC: the actor (widths a0..h..2A: loc and scale) runs on s and s', the two critics on
+    # (s', a'), (s, a) and (s, ã): 2*Fa + 6*Fc forward; backward, the critics' loss gives
+    # 2*(2*Fc - c0*h), the actor's loss the detached critics 2*Fc and the actor 2*Fa - a0*h
+    fs = a0 * h + 2 * h * h + h * 2 * 4
+    sac = 2 * batch * (12 * fc + 4 * fs - h * (2 * c0 + a0))
+    assert flops["sac"]["matmul_flops_per_update"] == sac
+    # TD3: twin critics, the actor every 2nd update: more than DDPG, less than SAC
     assert 1.0 < flops["td3"]["vs_ddpg"] < flops["sac"]["vs_ddpg"] < 2.0
 
 
