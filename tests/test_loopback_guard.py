@@ -18,14 +18,14 @@ import pytest
         (socket.AF_INET6, ("::1", 80, 0, 0), True),
         (socket.AF_INET6, ("::ffff:127.0.0.1", 80, 0, 0), True),
         (socket.AF_UNIX, "/tmp/ray/session/sockets/raylet", True),
-        # non-loopback destinations, all from the ranges reserved for documentation (never
-        # routed): a private-range or public address is refused by the same test
-        (socket.AF_INET, ("192.0.2.2", 6379), False),  # a Ray port on a non-loopback host
-        (socket.AF_INET, ("198.51.100.7", 80), False),
-        (socket.AF_INET, ("203.0.113.5", 53), False),
-        (socket.AF_INET6, ("2001:db8::1", 80, 0, 0), False),
-        (socket.AF_INET6, ("::ffff:198.51.100.7", 80, 0, 0), False),
+        # non-loopback destinations without naming a routable address: the unspecified
+        # addresses (outside 127.0.0.0/8 and ::1, so a check looser than is_loopback, e.g.
+        # "not global", lets them through) and names, which are refused unresolved
+        (socket.AF_INET, ("0.0.0.0", 6379), False),
+        (socket.AF_INET6, ("::", 80, 0, 0), False),
+        (socket.AF_INET6, ("::ffff:0.0.0.0", 80, 0, 0), False),
         (socket.AF_INET, ("example.invalid", 80), False),  # a name is not resolved
+        (socket.AF_INET, ("ray-head.invalid", 6379), False),
     ],
 )
 def test_only_loopback_destinations_pass(family, address, allowed):
@@ -36,10 +36,10 @@ def test_a_foreign_connect_is_refused_unsent_and_recorded(monkeypatch):
     sent = []
     guarded = conftest._guarded(lambda sock, address: sent.append(address))
     with socket.socket() as sock:
-        with pytest.raises(conftest.ForeignAddressError, match="loopback only.*192.0.2.1"):
-            guarded(sock, ("192.0.2.1", 9))  # TEST-NET-1: refused before any packet
+        with pytest.raises(conftest.ForeignAddressError, match="loopback only.*0.0.0.0"):
+            guarded(sock, ("0.0.0.0", 9))  # refused before any packet
         assert sent == []
-        assert conftest.FOREIGN_CONNECTIONS == ["('192.0.2.1', 9)"]
+        assert conftest.FOREIGN_CONNECTIONS == ["('0.0.0.0', 9)"]
         guarded(sock, ("127.0.0.1", 9))
         assert sent == [("127.0.0.1", 9)]
     conftest.FOREIGN_CONNECTIONS.clear()  # this test planted the record itself
@@ -51,6 +51,6 @@ def test_the_guard_is_installed_on_every_socket():
     sock.close()  # a closed socket: without the guard, connect fails (EBADF) and sends nothing
     for connect in (sock.connect, sock.connect_ex):
         with pytest.raises(conftest.ForeignAddressError):
-            connect(("203.0.113.5", 9))
-    assert conftest.FOREIGN_CONNECTIONS == ["('203.0.113.5', 9)"] * 2
+            connect(("0.0.0.0", 9))
+    assert conftest.FOREIGN_CONNECTIONS == ["('0.0.0.0', 9)"] * 2
     conftest.FOREIGN_CONNECTIONS.clear()
