@@ -1,6 +1,6 @@
 """SAC + HER (``algo=sac``): TorchRL's ``SACLoss`` (v2: twin critics, no value network) with a
-tanh-Gaussian actor and automatic entropy tuning, the normalisers of ``agent.py`` and the PER
-weighting of ``losses.py`` (``docs/recipe.md``, Algorithms)."""
+tanh-Gaussian actor and automatic entropy tuning, the normalisers of ``agent.py``, the PER
+weighting of ``losses.py`` and a tensor path like DDPG's (``docs/recipe.md``, Algorithms)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,13 @@ import torch
 from agent import make_critic, make_exploration, make_mlp, make_normalizers, normalize_modules
 from losses import HERLossMixin, make_loss_optimizer
 from omegaconf import DictConfig
+from tensor_networks import TensorGaussianActor, TensorTwinCritics, bind_params, read
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torchrl.envs import TransformedEnv
 from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import SACLoss
+from torchrl.objectives.utils import distance_loss
 
 
 class HERSACLoss(HERLossMixin, SACLoss):
@@ -23,11 +26,64 @@ class HERSACLoss(HERLossMixin, SACLoss):
     so ``[-1/(1-γ), 0]`` is not the range of its returns. The critics read the actor's
     normaliser statistics (:class:`agent.ReadNormalizer`); SAC has no target actor.
     ``td_error`` is ``|δ|``, the max over the critics, ``[B]``.
+
+    :meth:`forward` runs ``SACLoss.forward``'s steps and draws, in its order, on the networks
+    as functions of tensors (:mod:`tensor_networks`: the actor bound to its parameters, the
+    twin critics under ``vmap``), without the ``TensorDict`` dispatch of each network call;
+    ``tests/test_algos.py`` checks it against ``SACLoss.forward``, bit for bit. The other
+    methods (``qvalue_v2_loss``: the energy-TD analysis) are ``SACLoss``'s own.
     """
 
     def __init__(self, actor_network, qvalue_network, **kwargs):
         super().__init__(actor_network, qvalue_network, loss_function="l2", **kwargs)
         self._weigh_critic = False
+        self._bind()
+
+    def _bind(self) -> None:
+        """The actor holding its parameters and the tensor functions (``_paths``) of both
+        networks; redone after ``to()`` and ``load_state_dict`` (:class:`losses.HERLossMixin`)."""
+        actor = TensorGaussianActor(
+            bind_params(self.actor_network, self.actor_network_params, trained=True)
+        )
+        critics = TensorTwinCritics(self.qvalue_network, self.vmap_randomness)
+        if critics.in_keys[:2] != actor.in_keys:
+            raise TypeError(
+                f"HERSACLoss: the critics read {critics.in_keys[:2]} where the actor reads "
+                f"{actor.in_keys}; the tensor path passes the actor's inputs to both."
+            )
+        self.__dict__["_paths"] = {"actor": actor, "critics": critics}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actor, critics = self._paths["actor"], self._paths["critics"]
+        obs, goal, action = read(tensordict, critics.in_keys)
+        target = self._soft_td_target(tensordict)  # SACLoss draws a' first, then ã
+        pred = critics(self.qvalue_network_params, obs, goal, action).squeeze(-1)  # [K, B]
+        td_error = abs(pred - target)
+        loss_qvalue = distance_loss(
+            pred, target.expand_as(pred), loss_function=self.loss_function
+        ).sum(0)
+        weights = super()._maybe_get_priority_weight(tensordict)  # the critics' only
+        loss_qvalue = self._reduce_loss(loss_qvalue, tensordict, weights=weights)
+
+        new_action, log_prob = actor(obs, goal)
+        q = critics(self._cached_detached_qvalue_params, obs, goal, new_action)
+        loss_actor = self._reduce_loss(self._alpha * log_prob - q.min(0)[0].squeeze(-1))
+        log_prob = log_prob.detach()
+        loss_alpha = self._reduce_loss(self._alpha_loss(log_prob))
+        tensordict.set(self.tensor_keys.priority, td_error.detach().max(0)[0])
+        out = {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "loss_alpha": loss_alpha}
+        out.update(alpha=self._alpha, entropy=(-log_prob).mean())
+        return TensorDict(out, batch_size=[])
+
+    @torch.no_grad()
+    def _soft_td_target(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``r + γ·min_k (Q'_k(s', a') − α·log π(a'|s'))``, ``a' ~ π(·|s')``: ``[B]``."""
+        actor, critics = self._paths["actor"], self._paths["critics"]
+        next_obs = read(tensordict, actor.in_keys, next_step=True)
+        next_action, next_log_prob = actor(*next_obs)
+        next_q = critics(self.target_qvalue_network_params, *next_obs, next_action)
+        next_value = (next_q - self._alpha * next_log_prob.unsqueeze(-1)).min(0)[0]
+        return self.value_estimator.value_estimate(tensordict, next_value=next_value).squeeze(-1)
 
     def _maybe_get_priority_weight(self, tensordict):
         if not self._weigh_critic:

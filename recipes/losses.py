@@ -38,7 +38,9 @@ class HERLossMixin:
     authors' PER code; TorchRL's weighted mean is ``Σ w·loss / Σ w``), and target networks that
     read the online networks' buffers (the normaliser statistics), as the baselines' targets
     share the online ``o_stats``/``g_stats``: ``SoftUpdate`` averages parameters only, so
-    unshared target buffers would keep their initial values for ever."""
+    unshared target buffers would keep their initial values for ever. A loss with a tensor path
+    (``_bind`` sets ``_paths``: :mod:`tensor_networks`) binds it again after ``to()`` and
+    ``load_state_dict``."""
 
     def _share_target_buffers(self, *names: str) -> None:
         for name in names:
@@ -46,6 +48,18 @@ class HERLossMixin:
             for key, value in online.items(include_nested=True, leaves_only=True):
                 if not isinstance(value, nn.Parameter):
                     target.set(key, value)
+
+    def _apply(self, *args, **kwargs):
+        out = super()._apply(*args, **kwargs)
+        if "_paths" in self.__dict__:  # a loss with a tensor path, after its TorchRL __init__
+            self._bind()
+        return out
+
+    def load_state_dict(self, *args, **kwargs):
+        out = super().load_state_dict(*args, **kwargs)
+        if "_paths" in self.__dict__:
+            self._bind()
+        return out
 
     def _reduce_loss(self, loss, tensordict=None, *, mask=None, reduction=None, weights=None):
         if weights is None:
@@ -107,7 +121,7 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
     def _bind(self) -> None:
         """The four networks an update runs, each holding its parameters (not submodules: the
         state dict stays ``DDPGLoss``'s), and their tensor functions (``_paths``), which the
-        losses call. Redone after ``to()`` and ``load_state_dict``; moving
+        losses call. Redone after ``to()`` and ``load_state_dict`` (:class:`HERLossMixin`); moving
         the loss alone leaves the actor and critic modules (the collectors' policy, the
         normalisers' updates) behind, as with ``DDPGLoss``: build the networks on the device."""
         bound = self.__dict__
@@ -138,17 +152,6 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
             },
             batch_size=self.target_actor_network_params.batch_size,
         )
-
-    def _apply(self, *args, **kwargs):
-        out = super()._apply(*args, **kwargs)
-        if "_actor" in self.__dict__:  # not during DDPGLoss.__init__
-            self._bind()
-        return out
-
-    def load_state_dict(self, *args, **kwargs):
-        out = super().load_state_dict(*args, **kwargs)
-        self._bind()
-        return out
 
     def make_value_estimator(self, value_type=None, **hyperparams):
         return self._make_clipped_td0(value_type, hyperparams, self.actor_critic)

@@ -1,13 +1,15 @@
-"""The networks of the DDPG loss's hot path: the recipe's actor and critic (``agent.make_actor``,
-``agent.make_critic``) bound to the loss's parameters for good (:func:`bind_params`, not swapped
-in per call) and called as functions of tensors (:class:`TensorActor`, :class:`TensorCritic`):
-the same modules, parameters and operations, without the four ``TensorDictModule`` dispatches of
-each ``TensorDictSequential`` call (≈ 0.2 ms a network call here, five calls an update:
-docs/benchmarks.md, The tensor path).
+"""The networks of the DDPG and SAC losses' hot path: the recipe's actors and critics
+(``agent.make_actor``, ``agent_sac.make_sac_actor``, ``agent.make_critic``) bound to the loss's
+parameters for good (:func:`bind_params`, not swapped in per call) and called as functions of
+tensors (:class:`TensorActor`, :class:`TensorGaussianActor`, :class:`TensorCritic`,
+:class:`TensorTwinCritics`): the same modules, parameters and operations, without the
+``TensorDictModule`` dispatches of each ``TensorDictSequential`` call (≈ 0.2 ms a network call
+here: docs/benchmarks.md, The tensor path).
 
 The collectors, the checkpoints and every other user keep the ``TensorDictSequential``s; a
 network of another layout is refused by name, so a change to ``agent.py`` fails loudly here
-(``tests/test_recipe.py`` checks the losses bit for bit against ``DDPGLoss``'s own).
+(``tests/test_recipe.py`` and ``tests/test_algos.py`` check the losses bit for bit against
+``DDPGLoss``'s and ``SACLoss``'s own).
 """
 
 from __future__ import annotations
@@ -16,9 +18,10 @@ import copy
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.modules import MLP, TanhModule, ValueOperator
+from torchrl.modules import MLP, SafeProbabilisticModule, TanhModule, ValueOperator
+from torchrl.objectives.sac import compute_rsample_log_prob
 
 
 def _children(network: TensorDictSequential, kinds: tuple, role: str) -> list:
@@ -79,6 +82,64 @@ class TensorCritic:
         return self._mlp(self._obs(obs), self._goal(goal), self._rescale(action))
 
 
+class TensorGaussianActor:
+    """SAC's ``a ~ π(·|o, g)`` and ``log π(a|o, g)``: ``[μ, σ]`` of the MLP by the
+    ``NormalParamExtractor``, then one reparameterised draw of the actor's own distribution
+    (``TanhNormal`` with its bounds), scored as ``SACLoss`` scores it
+    (``compute_rsample_log_prob``): the same draw for the same random state."""
+
+    def __init__(self, actor: TensorDictSequential):
+        net, prob = _children(actor, (TensorDictSequential, SafeProbabilisticModule), "SAC actor")
+        obs, goal, mlp, extract = _children(net, (TensorDictModule,) * 4, "SAC actor's network")
+        if not isinstance(mlp.module, MLP) or not isinstance(extract.module, NormalParamExtractor):
+            raise TypeError(
+                "tensor_networks: the SAC actor's MLP or its extractor is not agent_sac.py's."
+            )
+        if list(prob.in_keys) != list(extract.out_keys):
+            raise TypeError(
+                f"tensor_networks: the SAC actor's distribution reads {prob.in_keys}, its "
+                f"network writes {extract.out_keys}."
+            )
+        self.in_keys = (obs.in_keys[0], goal.in_keys[0])
+        self._obs, self._goal, self._mlp, self._extract = (
+            obs.module,
+            goal.module,
+            mlp.module,
+            extract.module,
+        )
+        self._prob, self._names = (
+            prob,
+            [k[-1] if isinstance(k, tuple) else k for k in prob.dist_keys],
+        )
+
+    def __call__(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        params = self._extract(self._mlp(self._obs(obs), self._goal(goal)))
+        prob = self._prob  # its class and kwargs read per call, as get_dist
+        dist = prob.distribution_class(
+            **dict(zip(self._names, params, strict=True)), **dict(prob.distribution_kwargs)
+        )
+        return compute_rsample_log_prob(dist)
+
+
+class TensorTwinCritics:
+    """``Q_k(o, g, a)`` for every set ``k`` of the stacked critic parameters ``params`` ``[K]``:
+    ``[K, B, 1]``. :class:`TensorCritic` under ``torch.vmap`` with the parameters swapped in,
+    as ``SACLoss``'s ``_vmap_qnetworkN0`` runs the ``TensorDictSequential``."""
+
+    def __init__(self, critic: TensorDictSequential, randomness: str = "error"):
+        critic_fn = TensorCritic(critic)
+        self.in_keys = critic_fn.in_keys
+
+        def one(obs, goal, action, params):
+            with params.to_module(critic, preserve_module_state=False):
+                return critic_fn(obs, goal, action)
+
+        self._vmapped = torch.vmap(one, (None, None, None, 0), randomness=randomness)
+
+    def __call__(self, params: TensorDictBase, obs, goal, action) -> torch.Tensor:
+        return self._vmapped(obs, goal, action, params)
+
+
 def read(batch: TensorDictBase, keys: tuple, *, next_step: bool = False) -> list[torch.Tensor]:
     """``batch[key]`` (or ``batch["next", key]``) for each of ``keys``, detached (as
     ``DDPGLoss`` detaches its inputs: a batch that carries a graph does not train through it)."""
@@ -87,7 +148,7 @@ def read(batch: TensorDictBase, keys: tuple, *, next_step: bool = False) -> list
     if missing:
         where = 'batch["next"]' if next_step else "batch"
         raise KeyError(  # no single quotes: KeyError shows the repr of its message
-            f"the DDPG loss reads {', '.join(keys)} from {where}: {', '.join(missing)} missing "
+            f"the loss reads {', '.join(keys)} from {where}: {', '.join(missing)} missing "
             "(the replay buffer stores what the collector returns: check the observation keys "
             "of the env)"
         )

@@ -12,6 +12,7 @@ import torch
 from test_recipe import ROOT, compose
 from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SACLoss
 
 sys.path.insert(0, str(ROOT / "recipes"))
 import learners  # noqa: E402  (recipes/learners.py)
@@ -285,6 +286,62 @@ def test_sac_actor_is_a_tanh_gaussian_and_tests_with_its_mean():
     scale = torch.nn.functional.softplus(scale_param + math.log(math.exp(0.99) - 1)) + 0.01
     z = ((u - loc) / scale).flatten()
     assert abs(z.mean().item()) < 0.05 and abs(z.std().item() - 1) < 0.05
+
+
+def _sac_losses(forward, loss, batch):
+    torch.manual_seed(3)  # the same draws of a' and ã
+    out = forward(batch)
+    params = [p for p in loss.parameters() if p.requires_grad]
+    total = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+    return out, batch["td_error"], torch.autograd.grad(total, params, allow_unused=True)
+
+
+def _assert_tensor_path_equals_saclosss_forward(loss, batch):
+    ours = _sac_losses(loss, loss, batch.clone())
+    theirs = _sac_losses(lambda td: SACLoss.forward(loss, td), loss, batch.clone())
+    assert set(ours[0].keys()) == set(theirs[0].keys())
+    for key in theirs[0].keys():
+        assert torch.equal(ours[0][key], theirs[0][key]), key
+    assert torch.equal(ours[1], theirs[1])  # |δ|, PER's priorities
+    assert sum(g is not None for g in ours[2]) == 17  # actor 8, stacked critics 8, log α
+    pairs = zip(ours[2], theirs[2], strict=True)
+    assert all((x is None and y is None) or torch.equal(x, y) for x, y in pairs)
+
+
+def test_sac_tensor_path_computes_saclosss_own_losses_bit_for_bit():
+    """HERSACLoss.forward calls its networks as functions of tensors; SACLoss.forward runs the
+    TensorDict modules. Same losses, α, entropy, |δ| and gradients, bit for bit, with PER
+    weights: on a fresh loss, after an update, a soft update and a normaliser update, after
+    loading another loss's state dict, and in float64."""
+    cfg, _, normalizers, learner, batch = build("algo=sac", "sampler=per")
+    loss = learner.loss_module
+    batch["next", "reward"] = -(torch.arange(batch.numel()) % 3 == 0).float().unsqueeze(-1)
+    batch["priority_weight"] = torch.linspace(0.2, 1.0, batch.numel())
+    _assert_tensor_path_equals_saclosss_forward(loss, batch)
+
+    learner.update(batch.clone(), 0)
+    learner.target_updater.step()
+    normalizers[0].update(batch["observation"] * 2.5 - 0.7)
+    normalizers[1].update(batch["desired_goal"] + 0.3)
+    _assert_tensor_path_equals_saclosss_forward(loss, batch)
+
+    other = build("algo=sac", "sampler=per")[3].loss_module
+    with torch.no_grad():
+        for param in other.parameters():
+            param.add_(torch.randn_like(param) * 0.1)
+    torch.manual_seed(4)
+    before = loss(batch.clone())["loss_qvalue"]
+    loss.load_state_dict(other.state_dict())
+    torch.manual_seed(4)
+    after = loss(batch.clone())["loss_qvalue"]
+    torch.manual_seed(4)
+    assert not torch.equal(after, before) and torch.equal(
+        after, other(batch.clone())["loss_qvalue"]
+    )
+    _assert_tensor_path_equals_saclosss_forward(loss, batch)
+    loss.double()  # new tensors in the loss: the actor is bound again, to them
+    double = batch.apply(lambda x: x.double() if x.is_floating_point() else x)
+    _assert_tensor_path_equals_saclosss_forward(loss, double)
 
 
 def test_sac_importance_weights_weight_the_critic_loss_only():

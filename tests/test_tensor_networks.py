@@ -1,22 +1,31 @@
-"""recipes/tensor_networks.py: the actor and critic as functions of tensors are the
-``TensorDictSequential``s of ``agent.py``, bit for bit, and another layout is refused."""
+"""recipes/tensor_networks.py: the actors and critics as functions of tensors are the
+``TensorDictSequential``s of ``agent.py`` and ``agent_sac.py``, bit for bit, and another layout
+is refused."""
 
 from __future__ import annotations
 
+import math
 import sys
 
 import pytest
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from test_recipe import ROOT
 from torchrl.data import Bounded
-from torchrl.modules import MLP, TanhModule
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MLP, ProbabilisticActor, TanhModule, TanhNormal
 
 sys.path.insert(0, str(ROOT / "recipes"))
 import agent  # noqa: E402
-from tensor_networks import TensorActor, TensorCritic, read  # noqa: E402
+from tensor_networks import (  # noqa: E402
+    TensorActor,
+    TensorCritic,
+    TensorGaussianActor,
+    TensorTwinCritics,
+    read,
+)
 
 from torchrl_ebp.normalizers import RunningNormalizer  # noqa: E402
 
@@ -127,3 +136,73 @@ def test_another_layout_is_refused_naming_what_it_found():
     clamped.module[3].clamp = True
     with pytest.raises(TypeError, match="TanhModule is not agent.py's"):
         TensorActor(clamped)
+
+
+def sac_critic_of(norms, seed: int) -> TensorDictSequential:
+    class Env:  # what make_critic reads of an env: max_u = 1.5
+        action_spec_unbatched = Bounded(-1.5, 1.5, shape=(2,))
+
+    torch.manual_seed(seed)
+    cfg = OmegaConf.create({"network": {"hidden": [16, 16]}})
+    return agent.make_critic(cfg, Env(), norms, torch.device("cpu"), own_stats=False)
+
+
+def gaussian_actor_of(spec: Bounded, norms) -> ProbabilisticActor:
+    """``agent_sac.make_sac_actor``'s layout on a hand-made action spec."""
+    torch.manual_seed(3)
+    net = TensorDictSequential(
+        *agent.normalize_modules(norms),
+        TensorDictModule(
+            MLP(in_features=8, out_features=4, num_cells=[16, 16]),
+            in_keys=["observation_norm", "desired_goal_norm"],
+            out_keys=["loc_scale"],
+        ),
+        TensorDictModule(NormalParamExtractor(), in_keys=["loc_scale"], out_keys=["loc", "scale"]),
+    )
+    return ProbabilisticActor(
+        net,
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+    )
+
+
+def test_tensor_gaussian_actor_draws_the_sequential_actors_action_and_scores_it():
+    """Bounds [−2, 3]: the same draw as the ProbabilisticActor for the same random state, and
+    ``log π(a) = Σ log N(u; μ, σ) − Σ log(2.5·(1 − tanh²u))`` with ``u = atanh((a − 0.5)/2.5)``,
+    worked out here from the actor's own (μ, σ)."""
+    actor = gaussian_actor_of(Bounded(-2.0, 3.0, shape=(2,)), normalizers())
+    data = batch()
+    path = TensorGaussianActor(actor)
+    assert path.in_keys == ("observation", "desired_goal")
+    torch.manual_seed(7)
+    action, log_prob = path(*read(data, path.in_keys))
+    torch.manual_seed(7)
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = actor(data.select("observation", "desired_goal").clone())
+    assert torch.equal(action, out["action"]) and log_prob.shape == (32,)
+    assert ((action > -2) & (action < 3)).all() and not torch.equal(action[0], action[1])
+    u = torch.atanh((action.double() - 0.5) / 2.5)
+    loc, scale = out["loc"].double(), out["scale"].double()
+    log_normal = -0.5 * ((u - loc) / scale) ** 2 - scale.log() - 0.5 * math.log(2 * math.pi)
+    expected = (log_normal - torch.log(2.5 * (1 - torch.tanh(u) ** 2))).sum(-1)
+    torch.testing.assert_close(log_prob.double(), expected, rtol=1e-4, atol=1e-4)
+    with pytest.raises(TypeError, match="the SAC actor is not agent.py's layout"):
+        TensorGaussianActor(actor_of(Bounded(-1.0, 1.0, shape=(2,)), normalizers()))
+
+
+def test_tensor_twin_critics_are_the_critic_under_each_parameter_set():
+    """Two parameter sets of SAC's critic (reading the actor's normalisers) under vmap: each
+    slice is the ``TensorDictSequential`` run with that set swapped in."""
+    norms = normalizers()
+    critic, other = (sac_critic_of(norms, seed) for seed in (0, 9))
+    stacked = TensorDict.from_modules(critic, other, as_module=True)
+    data = batch()
+    twins = TensorTwinCritics(critic)
+    q = twins(stacked.data, *read(data, twins.in_keys))
+    assert q.shape == (2, 32, 1) and not torch.equal(q[0], q[1])
+    for k in range(2):
+        with stacked.data[k].to_module(critic):
+            expected = critic(data.select(*twins.in_keys).clone())["state_action_value"]
+        torch.testing.assert_close(q[k], expected, rtol=1e-6, atol=1e-6)
