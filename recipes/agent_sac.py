@@ -29,7 +29,7 @@ class HERSACLoss(HERLossMixin, SACLoss):
 
     :meth:`forward` runs ``SACLoss.forward``'s steps and draws, in its order, on the networks
     as functions of tensors (:mod:`tensor_networks`: the actor bound to its parameters, the
-    twin critics under ``vmap``), without the ``TensorDict`` dispatch of each network call;
+    twin critics as batched products), without the ``TensorDict`` dispatch of each network call;
     ``tests/test_algos.py`` checks it against ``SACLoss.forward``, bit for bit. The other
     methods (``qvalue_v2_loss``: the energy-TD analysis) are ``SACLoss``'s own.
     """
@@ -45,7 +45,7 @@ class HERSACLoss(HERLossMixin, SACLoss):
         actor = TensorGaussianActor(
             bind_params(self.actor_network, self.actor_network_params, trained=True)
         )
-        critics = TensorTwinCritics(self.qvalue_network, self.vmap_randomness)
+        critics = TensorTwinCritics(self.qvalue_network)
         if critics.in_keys[:2] != actor.in_keys:
             raise TypeError(
                 f"HERSACLoss: the critics read {critics.in_keys[:2]} where the actor reads "

@@ -2,7 +2,7 @@
 (``agent.make_actor``, ``agent_sac.make_sac_actor``, ``agent.make_critic``) bound to the loss's
 parameters for good (:func:`bind_params`, not swapped in per call) and called as functions of
 tensors (:class:`TensorActor`, :class:`TensorGaussianActor`, :class:`TensorCritic`,
-:class:`TensorTwinCritics`): the same modules, parameters and operations, without the
+:class:`TensorTwinCritics`): the same modules, parameters and products, without the
 ``TensorDictModule`` dispatches of each ``TensorDictSequential`` call (≈ 0.2 ms a network call
 here: docs/benchmarks.md, The tensor path).
 
@@ -123,21 +123,43 @@ class TensorGaussianActor:
 
 class TensorTwinCritics:
     """``Q_k(o, g, a)`` for every set ``k`` of the stacked critic parameters ``params`` ``[K]``:
-    ``[K, B, 1]``. :class:`TensorCritic` under ``torch.vmap`` with the parameters swapped in,
-    as ``SACLoss``'s ``_vmap_qnetworkN0`` runs the ``TensorDictSequential``."""
+    ``[K, B, 1]``. The critic's MLP runs as one batched ``matmul`` plus bias a layer over the
+    ``K`` weight sets: what ``SACLoss``'s ``vmap`` of the ``TensorDictSequential`` computes,
+    forward and backward, bit for bit (``tests/test_algos.py``; a fused ``baddbmm``, or the input
+    expanded to ``[K, B, in]`` first, differ in the last bit of the gradients), without its
+    per-call dispatch and parameter swap."""
 
-    def __init__(self, critic: TensorDictSequential, randomness: str = "error"):
-        critic_fn = TensorCritic(critic)
-        self.in_keys = critic_fn.in_keys
-
-        def one(obs, goal, action, params):
-            with params.to_module(critic, preserve_module_state=False):
-                return critic_fn(obs, goal, action)
-
-        self._vmapped = torch.vmap(one, (None, None, None, 0), randomness=randomness)
+    def __init__(self, critic: TensorDictSequential):
+        self._critic = TensorCritic(critic)
+        self.in_keys = self._critic.in_keys
+        mlp = self._critic._mlp
+        prefix = next(name for name, module in critic.named_modules() if module is mlp)
+        self._layers = []  # (weight key, bias key) of a Linear, or a layer without state
+        for index, layer in enumerate(mlp):
+            if isinstance(layer, nn.Linear) and layer.bias is not None:
+                key = (*prefix.split("."), str(index))
+                self._layers.append(((*key, "weight"), (*key, "bias")))
+            elif next(iter(layer.state_dict()), None) is None:
+                self._layers.append(layer)
+            else:
+                raise TypeError(
+                    f"tensor_networks: the critic's MLP holds a {type(layer).__name__}; the twin "
+                    "critics run Linear layers with biases and stateless activations only."
+                )
+        if mlp._reshape_out:
+            raise TypeError("tensor_networks: the critic's MLP reshapes its output.")
 
     def __call__(self, params: TensorDictBase, obs, goal, action) -> torch.Tensor:
-        return self._vmapped(obs, goal, action, params)
+        critic = self._critic
+        x = torch.cat([critic._obs(obs), critic._goal(goal), critic._rescale(action)], -1)
+        h = x  # [B, in]: matmul broadcasts it against the K weights, as vmap does
+        for layer in self._layers:
+            if isinstance(layer, tuple):
+                weight, bias = params.get(layer[0]), params.get(layer[1])
+                h = torch.matmul(h, weight.transpose(-1, -2)) + bias.unsqueeze(-2)
+            else:
+                h = layer(h)
+        return h
 
 
 def read(batch: TensorDictBase, keys: tuple, *, next_step: bool = False) -> list[torch.Tensor]:

@@ -206,3 +206,6 @@ def test_tensor_twin_critics_are_the_critic_under_each_parameter_set():
         with stacked.data[k].to_module(critic):
             expected = critic(data.select(*twins.in_keys).clone())["state_action_value"]
         torch.testing.assert_close(q[k], expected, rtol=1e-6, atol=1e-6)
+    critic.module[3].module[1] = torch.nn.LayerNorm(16)  # a layer with state, in place of a ReLU
+    with pytest.raises(TypeError, match="the critic's MLP holds a LayerNorm"):
+        TensorTwinCritics(critic)
