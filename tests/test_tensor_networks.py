@@ -11,14 +11,15 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from test_recipe import ROOT
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import MLP, ProbabilisticActor, TanhModule, TanhNormal
+from torchrl.modules import MLP, ProbabilisticActor, TanhModule
 
 sys.path.insert(0, str(ROOT / "recipes"))
 import agent  # noqa: E402
+import agent_sac  # noqa: E402
 from tensor_networks import (  # noqa: E402
     TensorActor,
     TensorCritic,
@@ -148,30 +149,21 @@ def sac_critic_of(norms, seed: int) -> TensorDictSequential:
 
 
 def gaussian_actor_of(spec: Bounded, norms) -> ProbabilisticActor:
-    """``agent_sac.make_sac_actor``'s layout on a hand-made action spec."""
+    """``agent_sac.make_sac_actor`` on a hand-made action spec."""
+
+    class Env:  # what make_sac_actor reads of an env
+        action_spec_unbatched = spec
+
     torch.manual_seed(3)
-    net = TensorDictSequential(
-        *agent.normalize_modules(norms),
-        TensorDictModule(
-            MLP(in_features=8, out_features=4, num_cells=[16, 16]),
-            in_keys=["observation_norm", "desired_goal_norm"],
-            out_keys=["loc_scale"],
-        ),
-        TensorDictModule(NormalParamExtractor(), in_keys=["loc_scale"], out_keys=["loc", "scale"]),
-    )
-    return ProbabilisticActor(
-        net,
-        in_keys=["loc", "scale"],
-        spec=spec,
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
-    )
+    cfg = OmegaConf.create({"network": {"hidden": [16, 16]}})
+    return agent_sac.make_sac_actor(cfg, Env(), norms, torch.device("cpu"))
 
 
 def test_tensor_gaussian_actor_draws_the_sequential_actors_action_and_scores_it():
-    """Bounds [−2, 3]: the same draw as the ProbabilisticActor for the same random state, and
-    ``log π(a) = Σ log N(u; μ, σ) − Σ log(2.5·(1 − tanh²u))`` with ``u = atanh((a − 0.5)/2.5)``,
-    worked out here from the actor's own (μ, σ)."""
+    """Bounds [−2, 3]: the same draw as the ProbabilisticActor for the same random state, and,
+    worked out here from the actor's own (μ, σ) and the standard normal ε of that state:
+    ``u = μ + σ·ε``, ``a = 0.5 + 2.5·tanh(u)``, ``log π(a) = Σ log N(u; μ, σ) − Σ log(2.5·(1 −
+    tanh²u))``."""
     actor = gaussian_actor_of(Bounded(-2.0, 3.0, shape=(2,)), normalizers())
     data = batch()
     path = TensorGaussianActor(actor)
@@ -183,11 +175,14 @@ def test_tensor_gaussian_actor_draws_the_sequential_actors_action_and_scores_it(
         out = actor(data.select("observation", "desired_goal").clone())
     assert torch.equal(action, out["action"]) and log_prob.shape == (32,)
     assert ((action > -2) & (action < 3)).all() and not torch.equal(action[0], action[1])
-    u = torch.atanh((action.double() - 0.5) / 2.5)
+    torch.manual_seed(7)
+    eps = torch.empty(32, 2).normal_()  # the draw of torch.distributions.Normal.rsample
     loc, scale = out["loc"].double(), out["scale"].double()
-    log_normal = -0.5 * ((u - loc) / scale) ** 2 - scale.log() - 0.5 * math.log(2 * math.pi)
+    u = loc + scale * eps.double()
+    torch.testing.assert_close(action.double(), 0.5 + 2.5 * torch.tanh(u), rtol=0, atol=1e-5)
+    log_normal = -0.5 * eps.double() ** 2 - scale.log() - 0.5 * math.log(2 * math.pi)
     expected = (log_normal - torch.log(2.5 * (1 - torch.tanh(u) ** 2))).sum(-1)
-    torch.testing.assert_close(log_prob.double(), expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(log_prob.double(), expected, rtol=1e-5, atol=1e-4)
     with pytest.raises(TypeError, match="the SAC actor is not agent.py's layout"):
         TensorGaussianActor(actor_of(Bounded(-1.0, 1.0, shape=(2,)), normalizers()))
 
