@@ -31,7 +31,9 @@ class HERSACLoss(HERLossMixin, SACLoss):
     as functions of tensors (:mod:`tensor_networks`: the actor bound to its parameters, the
     twin critics as batched products), without the ``TensorDict`` dispatch of each network call;
     ``tests/test_algos.py`` checks it against ``SACLoss.forward``, bit for bit. The other
-    methods (``qvalue_v2_loss``: the energy-TD analysis) are ``SACLoss``'s own.
+    methods (``qvalue_v2_loss``: the energy-TD analysis) are ``SACLoss``'s own, and so is the
+    forward on a batch of more than one dimension or with ``skip_done_states``, a ``reduction``
+    other than ``"mean"`` or ``average_rewards`` (:meth:`_tensor_path_applies`).
     """
 
     def __init__(self, actor_network, qvalue_network, **kwargs):
@@ -54,6 +56,8 @@ class HERSACLoss(HERLossMixin, SACLoss):
         self.__dict__["_paths"] = {"actor": actor, "critics": critics}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self._tensor_path_applies(tensordict):
+            return super().forward(tensordict)  # SACLoss's own steps, e.g. on a [T, B] batch
         actor, critics = self._paths["actor"], self._paths["critics"]
         obs, goal, action = read(tensordict, critics.in_keys)
         target = self._soft_td_target(tensordict)  # SACLoss draws a' first, then ã
@@ -67,13 +71,23 @@ class HERSACLoss(HERLossMixin, SACLoss):
 
         new_action, log_prob = actor(obs, goal)
         q = critics(self._cached_detached_qvalue_params, obs, goal, new_action)
-        loss_actor = self._reduce_loss(self._alpha * log_prob - q.min(0)[0].squeeze(-1))
+        loss_actor = self._reduce_loss(self._alpha * log_prob - q.min(0)[0].squeeze(-1), tensordict)
         log_prob = log_prob.detach()
-        loss_alpha = self._reduce_loss(self._alpha_loss(log_prob))
+        loss_alpha = self._reduce_loss(self._alpha_loss(log_prob), tensordict)
         tensordict.set(self.tensor_keys.priority, td_error.detach().max(0)[0])
         out = {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "loss_alpha": loss_alpha}
         out.update(alpha=self._alpha, entropy=(-log_prob).mean())
         return TensorDict(out, batch_size=[])
+
+    def _tensor_path_applies(self, tensordict: TensorDictBase) -> bool:
+        """The tensor path reproduces ``SACLoss.forward`` on a flat ``[B]`` batch with the
+        recipe's settings; any other batch shape or option runs ``SACLoss``'s own forward."""
+        return (
+            tensordict.ndim == 1
+            and not self.skip_done_states
+            and self.reduction == "mean"
+            and not getattr(self.value_estimator, "average_rewards", False)
+        )
 
     @torch.no_grad()
     def _soft_td_target(self, tensordict: TensorDictBase) -> torch.Tensor:

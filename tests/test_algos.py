@@ -344,6 +344,22 @@ def test_sac_tensor_path_computes_saclosss_own_losses_bit_for_bit():
     _assert_tensor_path_equals_saclosss_forward(loss, double)
 
 
+def test_sac_loss_runs_saclosss_own_forward_where_the_tensor_path_does_not_apply():
+    """A [T, B] batch (the twin critics' matmul would pair T with the critics) and
+    skip_done_states: the same numbers as SACLoss.forward, bit for bit."""
+    *_, learner, batch = build("algo=sac")
+    loss = learner.loss_module
+    two_d = batch.reshape(2, 25)
+    ours = _sac_losses(loss, loss, two_d.clone())
+    theirs = _sac_losses(lambda td: SACLoss.forward(loss, td), loss, two_d.clone())
+    assert ours[1].shape == (2, 25) and torch.equal(ours[1], theirs[1])
+    assert all(torch.equal(ours[0][k], theirs[0][k]) for k in theirs[0].keys())
+    loss.skip_done_states = True
+    batch["next", "done"][[9, 29]] = True
+    assert not loss._tensor_path_applies(batch)
+    _assert_tensor_path_equals_saclosss_forward(loss, batch)
+
+
 def test_sac_importance_weights_weight_the_critic_loss_only():
     *_, learner, batch = build("algo=sac", "sampler=per")
     loss = learner.loss_module
