@@ -34,7 +34,7 @@ seed: 2
 device: auto
 threads: 1
 run_dir: runs/sac_re/fetch_push/uniform/seed2
-resume: null
+resume: runs/sac_re/fetch_push/uniform/seed2
 compile: false
 compile_mode: default
 precision: fp32
