@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import NoReturn
 
 import hydra
 import torch
@@ -106,6 +107,109 @@ def epoch_metrics(cfg, progress, rb, learner, test, reward_fn) -> dict[str, floa
     return metrics
 
 
+def make_collectors(cfg, exploration_policy, actor, device):
+    """The training collector (``episodes_per_cycle`` episodes a worker with exploration) and
+    the evaluator (``eval_episodes`` deterministic ones)."""
+    collector = make_collector(
+        cfg,
+        exploration_policy,
+        episodes=worker_episodes(cfg, "episodes_per_cycle"),
+        deterministic=False,
+        device=device,
+    )
+    evaluator = make_collector(
+        cfg,
+        actor,
+        episodes=worker_episodes(cfg, "eval_episodes"),
+        deterministic=True,
+        device=device,
+    )
+    return collector, evaluator
+
+
+def train_cycle(
+    cfg, collector, train_batches, rb, add_energy, normalizers, learner, progress, device
+):
+    """One cycle: collect whole episodes from every worker, store them, update the normalisers;
+    then ``updates_per_cycle`` gradient updates on relabeled batches and one polyak update of
+    the targets."""
+    # 1. collect whole episodes from every worker, number them, add their energy, store them,
+    #    update the normalisers
+    t0 = time.perf_counter()
+    episodes = collect(  # [episodes of all workers * T]
+        collector,
+        train_batches,
+        seed=cfg.seed + progress.env_steps,
+        episodes=cycle_episodes(cfg),
+        role="training",
+        env_id=cfg.env.id,
+    )
+    episodes = add_energy(number_episodes(episodes, progress.episodes))
+    rb.extend(episodes)
+    update_normalizers(normalizers, episodes, cfg)
+    progress.add_episodes(episodes)
+    t1 = time.perf_counter()
+
+    # 2. gradient updates on relabeled batches (the algo's rule: learners.py)
+    for _ in range(updates_per_cycle(cfg)):
+        if cfg.sampler.name == "per":
+            rb.sampler.beta = per_beta(cfg, progress.updates, progress.anneal_updates)
+        batch = rb.sample()  # [batch_size], relabeled, on the buffer's device (CPU)
+        metrics, abs_td_error = learner.update(batch.to(device), progress.updates)
+        if cfg.sampler.name == "per":  # new priorities |delta|
+            rb.update_priority(batch["index"], abs_td_error.cpu())
+        progress.updates += 1
+        progress.add(**metrics)
+
+    # 3. one polyak update of the targets
+    learner.target_updater.step()
+    t2 = time.perf_counter()
+    progress.add(collect_time=t1 - t0, update_time=t2 - t1)
+    progress.cycle += 1
+
+
+def test_epoch(cfg, evaluator, test_batches, rb, learner, reward_fn, progress) -> dict[str, float]:
+    """The deterministic test episodes that close the epoch, and the epoch's logged scalars."""
+    test = collect(  # [test episodes of all workers * T]
+        evaluator,
+        test_batches,
+        # one seed an epoch: the workers' envs take the chain set_seed starts from it
+        seed=cfg.seed + 10**9 + progress.epoch,
+        episodes=cycle_episodes(cfg, "eval_episodes"),
+        role="test",
+        env_id=cfg.env.id,
+    )
+    return epoch_metrics(cfg, progress, rb, learner, test, reward_fn)
+
+
+def show_epoch(pbar, progress, metrics) -> None:
+    """The epoch's line under the progress bar, and the bar's postfix."""
+    summary = dict(
+        epoch=progress.epoch,
+        steps=progress.env_steps,
+        success=f"{metrics['test/success']:.3f}",
+        sps=f"{metrics['time/env_steps_per_s']:.0f}",
+        ups=f"{metrics['time/updates_per_s']:.0f}",
+    )
+    pbar.set_postfix(summary)
+    pbar.write(" ".join(f"{key}={value}" for key, value in summary.items()))
+
+
+def stop_with_checkpoint(run_dir, cfg, progress, learner, rb, logger, failure) -> NoReturn:
+    """After Ctrl-C (exit 130) or a worker failure (exit 1): save the checkpoint the run
+    resumes from, at the last finished cycle; with no finished cycle there is nothing to save."""
+    if failure is not None and progress.env_steps == 0:  # nothing stored yet: nothing to save
+        sys.exit(f"{failure}.\nNo cycle had finished, so there is no checkpoint: start again.")
+    save_checkpoint(run_dir, cfg, progress, learner.loss_module, learner.optimizer, rb, logger)
+    print(
+        ("" if failure is None else f"{failure}.\n")
+        + f"checkpoint saved at epoch {progress.epoch}, cycle {progress.cycle}: continue "
+        f"with resume={run_dir}",
+        file=sys.stdout if failure is None else sys.stderr,
+    )
+    sys.exit(1 if failure is not None else 130)  # 130: the shell's code for Ctrl-C
+
+
 @hydra.main(version_base="1.3", config_path="config", config_name="config")
 def main(cfg: DictConfig) -> None:
     # ---- run directory, device, seeds: every input error is raised here, before any work
@@ -134,20 +238,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.collector.backend == "ray":
         connect_ray(cfg)
     with interrupt.ignored():  # workers ignore Ctrl-C; the loop stops them cleanly
-        collector = make_collector(
-            cfg,
-            exploration_policy,
-            episodes=worker_episodes(cfg, "episodes_per_cycle"),
-            deterministic=False,
-            device=device,
-        )
-        evaluator = make_collector(
-            cfg,
-            actor,
-            episodes=worker_episodes(cfg, "eval_episodes"),
-            deterministic=True,
-            device=device,
-        )
+        collector, evaluator = make_collectors(cfg, exploration_policy, actor, device)
     train_batches, test_batches = iter(collector), iter(evaluator)
 
     # ---- resume: learner, buffer, counters and RNG states (last, so nothing draws after them)
@@ -156,7 +247,6 @@ def main(cfg: DictConfig) -> None:
         progress = load_checkpoint(run_dir, checkpoint, learner.loss_module, learner.optimizer, rb)
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)  # this run's (resumed: epochs)
     interrupt.install()
-    updates = updates_per_cycle(cfg)
 
     start = time.perf_counter() - progress.elapsed
     pbar = tqdm.tqdm(
@@ -169,67 +259,28 @@ def main(cfg: DictConfig) -> None:
     try:
         while progress.epoch < cfg.epochs and not interrupt.requested:
             while progress.cycle < cfg.cycles and not interrupt.requested:
-                # 1. collect whole episodes from every worker, number them, add their energy,
-                #    store them, update the normalisers
-                t0 = time.perf_counter()
-                episodes = collect(  # [episodes of all workers * T]
+                train_cycle(
+                    cfg,
                     collector,
                     train_batches,
-                    seed=cfg.seed + progress.env_steps,
-                    episodes=cycle_episodes(cfg),
-                    role="training",
-                    env_id=cfg.env.id,
+                    rb,
+                    add_energy,
+                    normalizers,
+                    learner,
+                    progress,
+                    device,
                 )
-                episodes = add_energy(number_episodes(episodes, progress.episodes))
-                rb.extend(episodes)
-                update_normalizers(normalizers, episodes, cfg)
-                progress.add_episodes(episodes)
-                t1 = time.perf_counter()
-
-                # 2. gradient updates on relabeled batches (the algo's rule: learners.py)
-                for _ in range(updates):
-                    if cfg.sampler.name == "per":
-                        rb.sampler.beta = per_beta(cfg, progress.updates, progress.anneal_updates)
-                    batch = rb.sample()  # [batch_size], relabeled, on the buffer's device (CPU)
-                    metrics, abs_td_error = learner.update(batch.to(device), progress.updates)
-                    if cfg.sampler.name == "per":  # new priorities |delta|
-                        rb.update_priority(batch["index"], abs_td_error.cpu())
-                    progress.updates += 1
-                    progress.add(**metrics)
-
-                # 3. one polyak update of the targets
-                learner.target_updater.step()
-                t2 = time.perf_counter()
-                progress.add(collect_time=t1 - t0, update_time=t2 - t1)
-                progress.cycle += 1
                 pbar.update(1)
             if progress.cycle < cfg.cycles:  # interrupted mid-epoch
                 break
 
             # ---- end of epoch: test episodes, log, checkpoint
-            test = collect(  # [test episodes of all workers * T]
-                evaluator,
-                test_batches,
-                # one seed an epoch: the workers' envs take the chain set_seed starts from it
-                seed=cfg.seed + 10**9 + progress.epoch,
-                episodes=cycle_episodes(cfg, "eval_episodes"),
-                role="test",
-                env_id=cfg.env.id,
-            )
-            metrics = epoch_metrics(cfg, progress, rb, learner, test, reward_fn)
+            metrics = test_epoch(cfg, evaluator, test_batches, rb, learner, reward_fn, progress)
             metrics["time/wall"] = time.perf_counter() - start
             logger.log_metrics(metrics, step=progress.env_steps)
             log_placement(run_dir, progress.epoch + 1, collector, evaluator)  # Ray only
             progress.epoch, progress.cycle, progress.epoch_sums = progress.epoch + 1, 0, {}
-            summary = dict(
-                epoch=progress.epoch,
-                steps=progress.env_steps,
-                success=f"{metrics['test/success']:.3f}",
-                sps=f"{metrics['time/env_steps_per_s']:.0f}",
-                ups=f"{metrics['time/updates_per_s']:.0f}",
-            )
-            pbar.set_postfix(summary)
-            pbar.write(" ".join(f"{key}={value}" for key, value in summary.items()))
+            show_epoch(pbar, progress, metrics)
             progress.elapsed = time.perf_counter() - start
             save_checkpoint(
                 run_dir, cfg, progress, learner.loss_module, learner.optimizer, rb, logger
@@ -239,18 +290,9 @@ def main(cfg: DictConfig) -> None:
     finally:
         pbar.close()
         shutdown(collector, evaluator)
-    if failure is not None and progress.env_steps == 0:  # nothing stored yet: nothing to save
-        sys.exit(f"{failure}.\nNo cycle had finished, so there is no checkpoint: start again.")
     if interrupt.requested or failure is not None:
         progress.elapsed = time.perf_counter() - start
-        save_checkpoint(run_dir, cfg, progress, learner.loss_module, learner.optimizer, rb, logger)
-        print(
-            ("" if failure is None else f"{failure}.\n")
-            + f"checkpoint saved at epoch {progress.epoch}, cycle {progress.cycle}: continue "
-            f"with resume={run_dir}",
-            file=sys.stdout if failure is None else sys.stderr,
-        )
-        sys.exit(1 if failure is not None else 130)  # 130: the shell's code for Ctrl-C
+        stop_with_checkpoint(run_dir, cfg, progress, learner, rb, logger, failure)
 
 
 if __name__ == "__main__":
