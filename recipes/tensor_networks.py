@@ -71,15 +71,15 @@ class TensorCritic:
         if not isinstance(value.module, MLP):
             raise TypeError("tensor_networks: the critic's MLP is not agent.py's.")
         self.in_keys = (obs.in_keys[0], goal.in_keys[0], rescale.in_keys[0])
-        self._obs, self._goal, self._rescale, self._mlp = (
-            obs.module,
-            goal.module,
-            rescale.module,
-            value.module,
-        )
+        self._obs, self._goal, self._rescale = obs.module, goal.module, rescale.module
+        self.mlp = value.module
+
+    def inputs(self, obs: torch.Tensor, goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The MLP's input ``[ô, ĝ, a / max_u]``: ``[B, obs + goal + action]``."""
+        return torch.cat([self._obs(obs), self._goal(goal), self._rescale(action)], -1)
 
     def __call__(self, obs: torch.Tensor, goal: torch.Tensor, action: torch.Tensor):
-        return self._mlp(self._obs(obs), self._goal(goal), self._rescale(action))
+        return self.mlp(self.inputs(obs, goal, action))
 
 
 class TensorGaussianActor:
@@ -132,7 +132,7 @@ class TensorTwinCritics:
     def __init__(self, critic: TensorDictSequential):
         self._critic = TensorCritic(critic)
         self.in_keys = self._critic.in_keys
-        mlp = self._critic._mlp
+        mlp = self._critic.mlp
         prefix = next(name for name, module in critic.named_modules() if module is mlp)
         self._layers = []  # (weight key, bias key) of a Linear, or a layer without state
         for index, layer in enumerate(mlp):
@@ -150,9 +150,8 @@ class TensorTwinCritics:
             raise TypeError("tensor_networks: the critic's MLP reshapes its output.")
 
     def __call__(self, params: TensorDictBase, obs, goal, action) -> torch.Tensor:
-        critic = self._critic
-        x = torch.cat([critic._obs(obs), critic._goal(goal), critic._rescale(action)], -1)
-        h = x  # [B, in]: matmul broadcasts it against the K weights, as vmap does
+        h = self._critic.inputs(obs, goal, action)  # [B, in]: matmul broadcasts it against
+        # the K weights, as vmap does
         for layer in self._layers:
             if isinstance(layer, tuple):
                 weight, bias = params.get(layer[0]), params.get(layer[1])

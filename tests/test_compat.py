@@ -81,12 +81,19 @@ def test_storage_privates_behave_as_the_package_uses_them():
 
 
 def test_the_recipes_private_uses_exist():
-    """recipes/: the loss internals HERDDPGLoss overrides or reads, the Ray constant the
-    loopback start patches, gymnasium's wrapped env."""
-    from torchrl.objectives import DDPGLoss
+    """recipes/: the loss internals HERDDPGLoss and HERSACLoss override or read, the MLP flag
+    the twin critics refuse, the Ray constant the loopback start patches."""
+    from torchrl.modules import MLP
+    from torchrl.objectives import DDPGLoss, SACLoss
 
-    for name in ("_reduce_loss", "_forward_value_estimator_keys", "_cached_detached_value_params"):
+    ddpg = ("_reduce_loss", "_forward_value_estimator_keys", "_cached_detached_value_params")
+    for name in (*ddpg, "_maybe_get_priority_weight"):
         assert hasattr(DDPGLoss, name), f"DDPGLoss.{name} is gone"
+    sac = ("_alpha", "_alpha_loss", "_cached_detached_qvalue_params", "_reduce_loss")
+    for name in (*sac, "_maybe_get_priority_weight", "_forward_value_estimator_keys"):
+        assert hasattr(SACLoss, name), f"SACLoss.{name} is gone"
+    assert MLP(in_features=3, out_features=1, num_cells=[4])._reshape_out is False
+    assert MLP(in_features=3, out_features=(2, 2), num_cells=[4])._reshape_out is True
     ray = pytest.importorskip("ray")
     from ray._private import ray_constants
 
