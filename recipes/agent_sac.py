@@ -138,8 +138,8 @@ def make_sac_actor(cfg: DictConfig, env: TransformedEnv, normalizers, device) ->
 
 def make_sac(cfg: DictConfig, env: TransformedEnv, device):
     """Actor, twin critics, the exploration policy (the actor's own samples, plus DDPG's noise
-    and random actions where ``exploration.*`` > 0; the preset sets both to 0), the loss and one
-    grouped Adam (actor, critics, ``log α``).
+    and random actions where ``exploration.*`` > 0; the preset: 30 % random actions), the loss
+    and one grouped Adam (actor, critics, ``log α``).
 
     Returns:
         ``actor, exploration_policy, normalizers, loss, optimizer`` (``make_learner`` adds the

@@ -168,7 +168,7 @@ def train_cycle(
     progress.cycle += 1
 
 
-def test_epoch(cfg, evaluator, test_batches, rb, learner, reward_fn, progress) -> dict[str, float]:
+def evaluate(cfg, evaluator, test_batches, rb, learner, reward_fn, progress) -> dict[str, float]:
     """The deterministic test episodes that close the epoch, and the epoch's logged scalars."""
     test = collect(  # [test episodes of all workers * T]
         evaluator,
@@ -197,7 +197,8 @@ def show_epoch(pbar, progress, metrics) -> None:
 
 def stop_with_checkpoint(run_dir, cfg, progress, learner, rb, logger, failure) -> NoReturn:
     """After Ctrl-C (exit 130) or a worker failure (exit 1): save the checkpoint the run
-    resumes from, at the last finished cycle; with no finished cycle there is nothing to save."""
+    resumes from, at the last finished cycle (a worker failure before the first cycle exits
+    without one: nothing was stored)."""
     if failure is not None and progress.env_steps == 0:  # nothing stored yet: nothing to save
         sys.exit(f"{failure}.\nNo cycle had finished, so there is no checkpoint: start again.")
     save_checkpoint(run_dir, cfg, progress, learner.loss_module, learner.optimizer, rb, logger)
@@ -275,7 +276,7 @@ def main(cfg: DictConfig) -> None:
                 break
 
             # ---- end of epoch: test episodes, log, checkpoint
-            metrics = test_epoch(cfg, evaluator, test_batches, rb, learner, reward_fn, progress)
+            metrics = evaluate(cfg, evaluator, test_batches, rb, learner, reward_fn, progress)
             metrics["time/wall"] = time.perf_counter() - start
             logger.log_metrics(metrics, step=progress.env_steps)
             log_placement(run_dir, progress.epoch + 1, collector, evaluator)  # Ray only

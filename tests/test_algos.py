@@ -62,7 +62,8 @@ def by_hand_stats(x: torch.Tensor):
 
 def test_algo_presets_and_their_bad_values():
     sac = compose("env=fetch_reach", "algo=sac")
-    assert (sac.optim.action_l2, sac.exploration.noise_eps, sac.exploration.random_eps) == (0, 0, 0.3)
+    exploration = sac.exploration.noise_eps, sac.exploration.random_eps
+    assert (sac.optim.action_l2, *exploration) == (0, 0, 0.3)
     assert compose("env=fetch_reach", "algo=td3").optim.action_l2 == 1.0  # as DDPG
     assert compose("env=fetch_reach").algo.name == "ddpg"
     assert compose("env=fetch_reach").run_dir == "runs/fetch_reach/ebp/seed1"

@@ -81,10 +81,10 @@ def test_storage_privates_behave_as_the_package_uses_them():
 
 
 def test_the_recipes_private_uses_exist():
-    """recipes/: the loss internals HERDDPGLoss and HERSACLoss override or read, the MLP flag
-    the twin critics refuse, the Ray constant the loopback start patches."""
+    """recipes/: the loss internals HERDDPGLoss, HERSACLoss and HERTD3Loss override or read,
+    the MLP flag the twin critics refuse, the Ray constant the loopback start patches."""
     from torchrl.modules import MLP
-    from torchrl.objectives import DDPGLoss, SACLoss
+    from torchrl.objectives import DDPGLoss, SACLoss, TD3Loss
 
     ddpg = ("_reduce_loss", "_forward_value_estimator_keys", "_cached_detached_value_params")
     for name in (*ddpg, "_maybe_get_priority_weight"):
@@ -92,7 +92,9 @@ def test_the_recipes_private_uses_exist():
     sac = ("_alpha", "_alpha_loss", "_cached_detached_qvalue_params", "_reduce_loss")
     for name in (*sac, "_maybe_get_priority_weight", "_forward_value_estimator_keys"):
         assert hasattr(SACLoss, name), f"SACLoss.{name} is gone"
+    assert hasattr(TD3Loss, "_cached_detach_qvalue_network_params"), "TD3Loss's detached critics"
     assert MLP(in_features=3, out_features=1, num_cells=[4])._reshape_out is False
+    assert hasattr(TD3Loss, "_cached_detach_qvalue_network_params"), "TD3Loss's detached critics"
     assert MLP(in_features=3, out_features=(2, 2), num_cells=[4])._reshape_out is True
     ray = pytest.importorskip("ray")
     from ray._private import ray_constants
