@@ -150,8 +150,8 @@ class TensorTwinCritics:
             raise TypeError("tensor_networks: the critic's MLP reshapes its output.")
 
     def __call__(self, params: TensorDictBase, obs, goal, action) -> torch.Tensor:
-        h = self._critic.inputs(obs, goal, action)  # [B, in]: matmul broadcasts it against
-        # the K weights, as vmap does
+        # [B, in]: matmul broadcasts it against the K weights, as vmap does
+        h = self._critic.inputs(obs, goal, action)
         for layer in self._layers:
             if isinstance(layer, tuple):
                 weight, bias = params.get(layer[0]), params.get(layer[1])

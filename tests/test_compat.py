@@ -86,15 +86,16 @@ def test_the_recipes_private_uses_exist():
     from torchrl.modules import MLP
     from torchrl.objectives import DDPGLoss, SACLoss, TD3Loss
 
-    ddpg = ("_reduce_loss", "_forward_value_estimator_keys", "_cached_detached_value_params")
-    for name in (*ddpg, "_maybe_get_priority_weight"):
-        assert hasattr(DDPGLoss, name), f"DDPGLoss.{name} is gone"
-    sac = ("_alpha", "_alpha_loss", "_cached_detached_qvalue_params", "_reduce_loss")
-    for name in (*sac, "_maybe_get_priority_weight", "_forward_value_estimator_keys"):
-        assert hasattr(SACLoss, name), f"SACLoss.{name} is gone"
-    assert hasattr(TD3Loss, "_cached_detach_qvalue_network_params"), "TD3Loss's detached critics"
+    shared = ("_reduce_loss", "_forward_value_estimator_keys", "_maybe_get_priority_weight")
+    privates = {
+        DDPGLoss: (*shared, "_cached_detached_value_params"),
+        SACLoss: (*shared, "_alpha", "_alpha_loss", "_cached_detached_qvalue_params"),
+        TD3Loss: ("_cached_detach_qvalue_network_params",),
+    }
+    for loss, names in privates.items():
+        for name in names:
+            assert hasattr(loss, name), f"{loss.__name__}.{name} is gone"
     assert MLP(in_features=3, out_features=1, num_cells=[4])._reshape_out is False
-    assert hasattr(TD3Loss, "_cached_detach_qvalue_network_params"), "TD3Loss's detached critics"
     assert MLP(in_features=3, out_features=(2, 2), num_cells=[4])._reshape_out is True
     ray = pytest.importorskip("ray")
     from ray._private import ray_constants
