@@ -127,13 +127,15 @@ def make_sac_actor(cfg: DictConfig, env: TransformedEnv, normalizers, device) ->
         ),
         TensorDictModule(NormalParamExtractor(), in_keys=["loc_scale"], out_keys=["loc", "scale"]),
     )
-    return ProbabilisticActor(
+    actor = ProbabilisticActor(
         net,
         in_keys=["loc", "scale"],
         spec=spec,
         distribution_class=TanhNormal,
         distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
-    ).to(device)
+    )
+    # as DDPG's actor: a call writes the action only (the collectors store what it writes)
+    return actor.select_out_keys(*actor.module[-1].out_keys).to(device)
 
 
 def make_sac(cfg: DictConfig, env: TransformedEnv, device):

@@ -174,10 +174,12 @@ def test_tensor_gaussian_actor_draws_the_sequential_actors_action_and_scores_it(
     with set_exploration_type(ExplorationType.RANDOM):
         out = actor(data.select("observation", "desired_goal").clone())
     assert torch.equal(action, out["action"]) and log_prob.shape == (32,)
+    assert set(out.keys()) == {"observation", "desired_goal", "action"}  # as DDPG's actor
     assert ((action > -2) & (action < 3)).all() and not torch.equal(action[0], action[1])
     torch.manual_seed(7)
     eps = torch.empty(32, 2).normal_()  # the draw of torch.distributions.Normal.rsample
-    loc, scale = out["loc"].double(), out["scale"].double()
+    params = actor.get_dist_params(data.select("observation", "desired_goal").clone())
+    loc, scale = params["loc"].double(), params["scale"].double()
     u = loc + scale * eps.double()
     torch.testing.assert_close(action.double(), 0.5 + 2.5 * torch.tanh(u), rtol=0, atol=1e-5)
     log_normal = -0.5 * eps.double() ** 2 - scale.log() - 0.5 * math.log(2 * math.pi)
