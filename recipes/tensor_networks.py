@@ -15,13 +15,15 @@ network of another layout is refused by name, so a change to ``agent.py`` fails 
 from __future__ import annotations
 
 import copy
+import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.modules import MLP, SafeProbabilisticModule, TanhModule, ValueOperator
-from torchrl.objectives.sac import compute_rsample_log_prob
+from torch.nn.functional import softplus
+from torchrl.modules import MLP, SafeProbabilisticModule, TanhModule, TanhNormal, ValueOperator
+from torchrl.modules.distributions.utils import safetanh_noeps
 
 
 def _children(network: TensorDictSequential, kinds: tuple, role: str) -> list:
@@ -82,11 +84,30 @@ class TensorCritic:
         return self.mlp(self.inputs(obs, goal, action))
 
 
+def tanh_normal_rsample_and_log_prob(loc, scale, bounds=None):
+    """``a = mid + half·tanh(u)``, ``u = μ + σ·ε``, ``ε ~ N(0, 1)``, and ``log π(a) = Σ log N(u; μ,
+    σ) − Σ log|da/du|``: ``TanhNormal(μ, σ, low, high).rsample_and_log_prob()`` (what
+    ``SACLoss`` calls) written out, op for op, without building the distribution. ``bounds``:
+    ``(mid, half, log|half|)`` where the bounds are not ``[-1, 1]`` (its affine part), else None.
+    ``tests/test_tensor_networks.py`` checks the draw, the log-prob and their gradients against
+    ``TanhNormal``'s own, bit for bit."""
+    eps = torch.empty(loc.shape, dtype=loc.dtype, device=loc.device).normal_()  # Normal.rsample
+    u = loc + eps * scale
+    action = safetanh_noeps(u)  # SafeTanhTransform
+    log_normal = -((u - loc) ** 2) / (2 * scale**2) - scale.log() - math.log(math.sqrt(2 * math.pi))
+    log_det = 2.0 * (math.log(2.0) - u - softplus(-2.0 * u))  # TanhTransform's
+    if bounds is not None:
+        mid, half, log_half = bounds
+        action = mid + half * action  # AffineTransform
+        log_det = log_det + log_half.expand(u.shape)
+    return action, log_normal.sum(-1) - log_det.sum(-1)
+
+
 class TensorGaussianActor:
     """SAC's ``a ~ π(·|o, g)`` and ``log π(a|o, g)``: ``[μ, σ]`` of the MLP by the
-    ``NormalParamExtractor``, then one reparameterised draw of the actor's own distribution
-    (``TanhNormal`` with its bounds), scored as ``SACLoss`` scores it
-    (``compute_rsample_log_prob``): the same draw for the same random state."""
+    ``NormalParamExtractor``, then one reparameterised draw of the actor's ``TanhNormal`` with
+    its bounds, scored as ``SACLoss`` scores it (:func:`tanh_normal_rsample_and_log_prob`): the
+    same draw for the same random state. The bounds are read once, here."""
 
     def __init__(self, actor: TensorDictSequential):
         net, prob = _children(actor, (TensorDictSequential, SafeProbabilisticModule), "SAC actor")
@@ -95,10 +116,17 @@ class TensorGaussianActor:
             raise TypeError(
                 "tensor_networks: the SAC actor's MLP or its extractor is not agent_sac.py's."
             )
-        if list(prob.in_keys) != list(extract.out_keys):
+        kwargs = dict(prob.distribution_kwargs)
+        names = [k[-1] if isinstance(k, tuple) else k for k in prob.dist_keys]
+        if prob.distribution_class is not TanhNormal or not set(kwargs) <= {"low", "high"}:
             raise TypeError(
-                f"tensor_networks: the SAC actor's distribution reads {prob.in_keys}, its "
-                f"network writes {extract.out_keys}."
+                "tensor_networks: the SAC actor's distribution is not agent_sac.py's TanhNormal "
+                f"with bounds only; got {prob.distribution_class.__name__}({sorted(kwargs)})."
+            )
+        if list(prob.in_keys) != list(extract.out_keys) or names != ["loc", "scale"]:
+            raise TypeError(
+                f"tensor_networks: the SAC actor's distribution reads {prob.in_keys} as "
+                f"{names}, its network writes {extract.out_keys}."
             )
         self.in_keys = (obs.in_keys[0], goal.in_keys[0])
         self._obs, self._goal, self._mlp, self._extract = (
@@ -107,18 +135,26 @@ class TensorGaussianActor:
             mlp.module,
             extract.module,
         )
-        self._prob, self._names = (
-            prob,
-            [k[-1] if isinstance(k, tuple) else k for k in prob.dist_keys],
-        )
+        self._bounds = _affine_bounds(kwargs.get("low", -1.0), kwargs.get("high", 1.0))
 
     def __call__(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        params = self._extract(self._mlp(self._obs(obs), self._goal(goal)))
-        prob = self._prob  # its class and kwargs read per call, as get_dist
-        dist = prob.distribution_class(
-            **dict(zip(self._names, params, strict=True)), **dict(prob.distribution_kwargs)
-        )
-        return compute_rsample_log_prob(dist)
+        loc, scale = self._extract(self._mlp(self._obs(obs), self._goal(goal)))
+        bounds = self._bounds
+        if bounds is not None and bounds[0].device != loc.device:  # as TanhNormal moves them
+            bounds = self._bounds = tuple(t.to(loc.device) for t in bounds)
+        return tanh_normal_rsample_and_log_prob(loc, scale, bounds)
+
+
+def _affine_bounds(low, high) -> tuple[torch.Tensor, ...] | None:
+    """TanhNormal's affine part, ``(mid, half, log|half|)``, or None where it has none (its
+    bounds are [-1, 1])."""
+    low, high = torch.as_tensor(low), torch.as_tensor(high)
+    if not (high > low).all():
+        raise ValueError(f"tensor_networks: the SAC actor's bounds {low} .. {high} are empty.")
+    if not ((high != 1.0).any() or (low != -1.0).any()):
+        return None
+    half = (high - low) / 2
+    return (high + low) / 2, half, torch.abs(half).log()
 
 
 class TensorTwinCritics:
@@ -155,7 +191,10 @@ class TensorTwinCritics:
         for layer in self._layers:
             if isinstance(layer, tuple):
                 weight, bias = params.get(layer[0]), params.get(layer[1])
-                h = torch.matmul(h, weight.transpose(-1, -2)) + bias.unsqueeze(-2)
+                h = torch.matmul(h, weight.transpose(-1, -2))
+                h += bias.unsqueeze(-2)  # in place: the same sums, one [K, B, out] less
+            elif type(layer) is nn.ReLU:
+                h = torch.relu_(h)  # in place, as above (the sum's backward does not read it)
             else:
                 h = layer(h)
         return h

@@ -189,6 +189,38 @@ def test_tensor_gaussian_actor_draws_the_sequential_actors_action_and_scores_it(
         TensorGaussianActor(actor_of(Bounded(-1.0, 1.0, shape=(2,)), normalizers()))
 
 
+@pytest.mark.parametrize("low, high", [(-1.0, 1.0), (-2.0, 3.0)])
+def test_tanh_gaussian_draw_and_log_prob_are_tanhnormals_own_with_their_gradients(low, high):
+    """The written-out draw and log-prob: the action, log π and the gradients of both with
+    respect to every actor parameter equal ``TanhNormal.rsample_and_log_prob`` on the actor's
+    own distribution (what ``SACLoss`` scores), bit for bit; with the bounds' affine part
+    (``[-2, 3]``) and without it (``[-1, 1]``)."""
+    actor = gaussian_actor_of(Bounded(low, high, shape=(2,)), normalizers())
+    data, path = batch(), TensorGaussianActor(actor)
+    params = [p for p in actor.parameters() if p.requires_grad]
+    assert len(params) == 6  # three linear layers
+
+    def drawn(draw):
+        torch.manual_seed(11)
+        action, log_prob = draw()
+        weights = torch.linspace(-1.0, 2.0, action.numel()).reshape(action.shape)
+        total = (action * weights).sum() + (log_prob * torch.linspace(0.5, 1.5, 32)).sum()
+        return action, log_prob, torch.autograd.grad(total, params)
+
+    ours = drawn(lambda: path(*read(data, path.in_keys)))
+    theirs = drawn(lambda: actor.get_dist(data.clone()).rsample_and_log_prob())
+    assert torch.equal(ours[0], theirs[0]) and torch.equal(ours[1], theirs[1])
+    assert all(map(torch.equal, ours[2], theirs[2]))
+    assert not torch.equal(ours[1][0], ours[1][1])  # a log-prob per row
+
+
+def test_gaussian_actor_of_another_distribution_is_refused_by_name():
+    actor = gaussian_actor_of(Bounded(-1.0, 1.0, shape=(2,)), normalizers())
+    actor.module[-1].distribution_kwargs["tanh_loc"] = True
+    with pytest.raises(TypeError, match=r"not agent_sac.py's TanhNormal.*\['high', 'low', 'tanh_loc'\]"):
+        TensorGaussianActor(actor)
+
+
 def test_tensor_twin_critics_are_the_critic_under_each_parameter_set():
     """Two parameter sets of SAC's critic (reading the actor's normalisers) under vmap: each
     slice is the ``TensorDictSequential`` run with that set swapped in."""
