@@ -14,7 +14,9 @@ other work first: the load average is recorded.
 
 Beside the times, the arithmetic: the matrix-multiply FLOPs of one update of each algo (forward
 and backward, counted at the dispatcher on a batch of the recipe's buffer; TD3's averaged over
-its actor delay), which no machine changes. Details: docs/benchmarks.md.
+its actor delay), which no machine changes; and the ms of one update of each, alternated in one
+process (2·``--rounds`` rounds of 40), which a change of load between the epochs' processes
+does not skew. Details: docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,28 +84,51 @@ class MatmulFlops(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def update_flops(quick: bool, env: str) -> dict:
-    """Matmul FLOPs of one update per algo, on a batch of the recipe's buffer after a cycle."""
-    from overhead_arms import FULL, QUICK, RecipeArm
+def update_costs(quick: bool, env: str, threads: str, rounds: int) -> tuple[dict, dict]:
+    """Matmul FLOPs of one update per algo, and ms per update of each, alternated in one
+    process (a change of load hits the algos alike, unlike the epochs' separate processes):
+    on a batch of the recipe's buffer after a cycle, at the recipe's ``threads``."""
+    from overhead_arms import FULL, QUICK, RecipeArm, recipe
 
-    flops = {}
-    for algo in ALGOS:
-        sched = dict(QUICK) if quick else dict(FULL, env=env)
-        arm = RecipeArm("ebp", sched | {"algo": algo, "threads": 1}, seed=1)
-        try:
+    threads = threads if threads == "auto" else int(threads)
+    sched = dict(QUICK) if quick else dict(FULL, env=env)
+    arms = {a: RecipeArm("ebp", sched | {"algo": a, "threads": threads}, seed=1) for a in ALGOS}
+    try:
+        batches = {}
+        for algo, arm in arms.items():
             arm.cycle(timed=False)
-            batch, counts = arm.rb.sample(), []
-            for step in range(arm.learner.policy_delay):  # TD3: with and without its actor
-                with MatmulFlops() as counter:
-                    arm.learner.update(batch, step)
-                counts.append(counter.flops)
-        finally:
+            batches[algo] = arm.rb.sample()
+        flops = {algo: count_flops(arm.learner, batches[algo]) for algo, arm in arms.items()}
+        torch.set_num_threads(recipe.resolve_threads(threads))
+        times = {algo: [] for algo in ALGOS}
+        for round_ in range(1 if quick else 2 * rounds):
+            for algo in ALGOS if round_ % 2 == 0 else reversed(ALGOS):
+                times[algo].append(ms_per_update(arms[algo].learner, batches[algo], quick))
+    finally:
+        for arm in arms.values():
             arm.close()
-        flops[algo] = {"matmul_flops_per_update": statistics.mean(counts), "batch_size": len(batch)}
+    update_ms = {a: {"ms_per_update": statistics.median(t), "rounds": t} for a, t in times.items()}
     for algo in ALGOS:
-        ratio = flops[algo]["matmul_flops_per_update"] / flops["ddpg"]["matmul_flops_per_update"]
-        flops[algo]["vs_ddpg"] = ratio
-    return flops
+        for costs, key in ((flops, "matmul_flops_per_update"), (update_ms, "ms_per_update")):
+            costs[algo]["vs_ddpg"] = costs[algo][key] / costs["ddpg"][key]
+    return flops, update_ms
+
+
+def count_flops(learner, batch) -> dict:
+    counts = []
+    for step in range(learner.policy_delay):  # TD3: with and without its actor
+        with MatmulFlops() as counter:
+            learner.update(batch.clone(), step)
+        counts.append(counter.flops)
+    return {"matmul_flops_per_update": statistics.mean(counts), "batch_size": len(batch)}
+
+
+def ms_per_update(learner, batch, quick: bool) -> float:
+    updates = 2 if quick else 40  # a multiple of TD3's delay
+    start = time.perf_counter()
+    for step in range(updates):
+        learner.update(batch.clone(), step)
+    return (time.perf_counter() - start) / updates * 1e3
 
 
 def main() -> None:
@@ -134,12 +160,13 @@ def main() -> None:
     for algo in ALGOS:
         results[algo]["s_per_epoch_vs_ddpg"] = results[algo]["s_per_epoch"] / ddpg
     ratio = results["sac"]["s_per_epoch_vs_ddpg"]
-    flops = update_flops(args.quick, args.env)
+    flops, update_ms = update_costs(args.quick, args.env, args.threads, args.rounds)
     report = {
         "meta": machine_info()
         | {"quick": args.quick, "overrides": overrides, "load_avg_before": load_before},
         "results": results,
         "update_flops": flops,
+        "update_ms": update_ms,
         "targets": [
             {
                 "name": "sac_s_per_epoch_vs_ddpg",
@@ -157,7 +184,8 @@ def main() -> None:
             f"{algo}: {r['s_per_epoch']:.1f} s/epoch ({r['s_per_epoch_vs_ddpg']:.2f}x ddpg), "
             f"{r['env_steps_per_s']:.0f} env steps/s, {r['updates_per_s']:.0f} updates/s, "
             f"{flops[algo]['matmul_flops_per_update'] / 1e6:.1f} MFLOP an update "
-            f"({flops[algo]['vs_ddpg']:.2f}x ddpg)"
+            f"({flops[algo]['vs_ddpg']:.2f}x ddpg), {update_ms[algo]['ms_per_update']:.2f} ms an "
+            f"update in one process ({update_ms[algo]['vs_ddpg']:.2f}x ddpg)"
         )
     print(f"wrote {out_dir / 'algo_speed.json'}")
 

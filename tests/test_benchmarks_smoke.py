@@ -255,6 +255,10 @@ def test_algo_speed_quick_writes_its_schema(tmp_path):
     assert flops["sac"]["matmul_flops_per_update"] == sac
     # TD3: twin critics, the actor every 2nd update: more than DDPG, less than SAC
     assert 1.0 < flops["td3"]["vs_ddpg"] < flops["sac"]["vs_ddpg"] < 2.0
+    update_ms = report["update_ms"]
+    assert set(update_ms) == {"ddpg", "td3", "sac"} and update_ms["ddpg"]["vs_ddpg"] == 1.0
+    for record in update_ms.values():
+        assert len(record["rounds"]) == 1 and record["ms_per_update"] == record["rounds"][0] > 0
 
 
 def test_update_paths_quick_writes_its_schema(tmp_path):

@@ -217,7 +217,8 @@ def test_tanh_gaussian_draw_and_log_prob_are_tanhnormals_own_with_their_gradient
 def test_gaussian_actor_of_another_distribution_is_refused_by_name():
     actor = gaussian_actor_of(Bounded(-1.0, 1.0, shape=(2,)), normalizers())
     actor.module[-1].distribution_kwargs["tanh_loc"] = True
-    with pytest.raises(TypeError, match=r"not agent_sac.py's TanhNormal.*\['high', 'low', 'tanh_loc'\]"):
+    expected = r"not agent_sac.py's TanhNormal.*\['high', 'low', 'tanh_loc'\]"
+    with pytest.raises(TypeError, match=expected):
         TensorGaussianActor(actor)
 
 
