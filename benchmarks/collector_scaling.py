@@ -176,6 +176,44 @@ def time_phase(plan: list, cycles: int, reference: str) -> dict:
     return results
 
 
+def make_plan(env: str, episodes: int, no_ray: bool) -> tuple[list, dict]:
+    """The phase-1 setups ``(name, cfg, builder)``, and the Ray setups skipped and why (Ray not
+    installed, or ``--no-ray``); connects the local Ray instance when the Ray setups run."""
+    plan = [
+        ("local_1", config(env, episodes, 1), recipe_collector),
+        ("local_2", config(env, episodes, 2), recipe_collector),
+        ("parallel_env_2", config(env, episodes, 2), parallel_env_collector),
+        ("local_1_batched", config(env, episodes, 1, "local", 1, BATCHED), recipe_collector),
+        ("local_2_batched", config(env, episodes, 2, "local", 1, BATCHED), recipe_collector),
+    ]
+    ray_setups = ("ray_1", "ray_2", "ray_2nodes_2")
+    if no_ray:
+        return plan, dict.fromkeys(ray_setups, "--no-ray")
+    try:
+        import ray  # noqa: F401
+    except ModuleNotFoundError:
+        return plan, dict.fromkeys(ray_setups, "ray is not installed")
+    ray_cluster.connect_ray(config(env, episodes, 2, "ray"))  # a local instance with 2 CPUs
+    plan += [  # both Ray setups share it (Ray CPUs only schedule actors)
+        ("ray_1", config(env, episodes, 1, "ray", cpus=0.5), recipe_collector),
+        ("ray_2", config(env, episodes, 2, "ray", cpus=0.5), recipe_collector),
+    ]
+    return plan, {}
+
+
+def two_node_phase(env: str, episodes: int, cycles: int) -> dict:
+    """Phase 2: the driver leaves the local instance and joins a 2-node loopback cluster."""
+    with ray_cluster.loopback_cluster(cpus_per_node=1) as cluster:
+        address = f"ray.address={cluster.address}"
+        on_nodes = config(env, episodes, 2, "ray", 1, address, "ray.spread=true")
+        ray_cluster.connect_ray(on_nodes)
+        phase = [
+            ("local_1_phase2", config(env, episodes, 1), recipe_collector),
+            ("ray_2nodes_2", on_nodes, recipe_collector),
+        ]
+        return time_phase(phase, cycles, "local_1_phase2")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny CI size")
@@ -194,43 +232,12 @@ def main() -> None:
         sched["cycles"] = args.cycles
     torch.set_num_threads(1)
     env, episodes = sched["env"], sched["episodes_per_cycle"]
-
-    plan = [
-        ("local_1", config(env, episodes, 1), recipe_collector),
-        ("local_2", config(env, episodes, 2), recipe_collector),
-        ("parallel_env_2", config(env, episodes, 2), parallel_env_collector),
-        ("local_1_batched", config(env, episodes, 1, "local", 1, BATCHED), recipe_collector),
-        ("local_2_batched", config(env, episodes, 2, "local", 1, BATCHED), recipe_collector),
-    ]
-    skipped = {}
-    try:
-        import ray  # noqa: F401
-
-        ray_cluster.connect_ray(config(env, episodes, 2, "ray"))  # a local instance with 2 CPUs
-        plan += [  # both Ray setups share it (Ray CPUs only schedule actors)
-            ("ray_1", config(env, episodes, 1, "ray", cpus=0.5), recipe_collector),
-            ("ray_2", config(env, episodes, 2, "ray", cpus=0.5), recipe_collector),
-        ]
-    except ModuleNotFoundError:
-        skipped = {"ray_1": "ray is not installed", "ray_2": "ray is not installed"}
-    if args.no_ray:
-        plan = [p for p in plan if not p[0].startswith("ray")]
-        skipped = {"ray_1": "--no-ray", "ray_2": "--no-ray"}
+    plan, skipped = make_plan(env, episodes, args.no_ray)
 
     load_before, start = list(os.getloadavg()), time.perf_counter()
     results = time_phase(plan, sched["cycles"], "local_1")
-    if skipped:
-        skipped["ray_2nodes_2"] = skipped["ray_2"]
-    else:  # phase 2: the driver leaves the local instance and joins a 2-node cluster
-        with ray_cluster.loopback_cluster(cpus_per_node=1) as cluster:
-            address = f"ray.address={cluster.address}"
-            on_nodes = config(env, episodes, 2, "ray", 1, address, "ray.spread=true")
-            ray_cluster.connect_ray(on_nodes)
-            phase = [
-                ("local_1_phase2", config(env, episodes, 1), recipe_collector),
-                ("ray_2nodes_2", on_nodes, recipe_collector),
-            ]
-            results.update(time_phase(phase, sched["cycles"], "local_1_phase2"))
+    if not skipped:
+        results.update(two_node_phase(env, episodes, sched["cycles"]))
     results.update({name: {"skipped": why} for name, why in skipped.items()})
     report = {
         "meta": {
@@ -254,16 +261,22 @@ def main() -> None:
     }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "collector_scaling.json").write_text(json.dumps(report, indent=2) + "\n")
+    print_report(report)
+    print(f"wrote {args.out / 'collector_scaling.json'}")
+
+
+def print_report(report: dict) -> None:
+    sched, meta = report["schedule"], report["meta"]
     print(
-        f"\n{report['schedule']['env_id']}: {sched['cycles']} timed cycles of "
-        f"{episodes} episode(s) per worker, cpu={report['meta']['cpu_model']}, load "
-        f"{load_before[0]:.2f} -> {report['meta']['load_avg_after'][0]:.2f}"
+        f"\n{sched['env_id']}: {sched['cycles']} timed cycles of "
+        f"{sched['episodes_per_cycle']} episode(s) per worker, cpu={meta['cpu_model']}, load "
+        f"{meta['load_avg_before'][0]:.2f} -> {meta['load_avg_after'][0]:.2f}"
     )
     print(
         f"{'setup':16} {'workers':>7} {'median cycle s':>14} {'env steps/s':>11} {'vs 1':>6} "
         f"{'weight update s':>15} {'weight check s':>14}"
     )
-    for name, record in results.items():
+    for name, record in report["results"].items():
         if "skipped" in record:
             print(f"{name:16} skipped: {record['skipped']}")
             continue
@@ -273,7 +286,6 @@ def main() -> None:
             f"{record['median_weight_update_s']:>15.4f} "
             f"{record['median_weight_check_s'] or 0:>14.4f}"
         )
-    print(f"wrote {args.out / 'collector_scaling.json'}")
 
 
 if __name__ == "__main__":

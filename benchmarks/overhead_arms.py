@@ -113,21 +113,10 @@ class RecipeArm:
         env.close()
         self.rb = recipe.make_replay_buffer(cfg, reward_fn)
         self.energy = recipe.make_energy(cfg.env)
-        self.collector = workers.make_collector(
-            cfg,
-            exploration,
-            episodes=recipe.worker_episodes(cfg, "episodes_per_cycle"),
-            deterministic=False,
-            device=self.device,
+        self.collector, self.evaluator = workers.make_collectors(
+            cfg, exploration, self.actor, self.device
         )
         self.batches = iter(self.collector)
-        self.evaluator = workers.make_collector(
-            cfg,
-            self.actor,
-            episodes=recipe.worker_episodes(cfg, "eval_episodes"),
-            deterministic=True,
-            device=self.device,
-        )
         self.test_batches = iter(self.evaluator)
         self.run_dir = Path(tempfile.mkdtemp(prefix=f"training_overhead_{sampler}_"))
         self.logger = run_logs.make_logger(cfg, self.run_dir, None)

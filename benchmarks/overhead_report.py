@@ -122,42 +122,9 @@ def build_report(args, sched, arms, sb3, load_before, wall_s, torch_threads: int
     """The JSON report; ``torch_threads``: those the arms ran with (a closed
     ``MultiSyncCollector`` hands its workers' threads back to this process)."""
     results = {arm.name: arm_record(arm, sched["epochs"]) for arm in arms}
-    base = results["uniform"]
-    for rec in results.values():
-        rec["ratio_to_uniform"] = {
-            p: rec["seconds_per_epoch"][p] / base["seconds_per_epoch"][p]
-            for p in (*PHASES, "total")
-        }
-        rec["ratio_to_uniform_median_cycle"] = (
-            rec["median_cycle_s"]["total"] / base["median_cycle_s"]["total"]
-        )
     peer = arm_record(sb3, sched["epochs"])
-    for rec in results.values():
-        rec["vs_sb3"] = {k: rec[k] / peer[k] for k in ("env_steps_per_s", "updates_per_s")}
-    ebp = results["ebp"]
-    targets = [
-        _target(
-            "ebp_epoch_time_vs_uniform",
-            ebp["ratio_to_uniform"]["total"],
-            "<=",
-            1.05,
-            "paper Table 2: EBP 0.97-1.02x HER",
-        ),
-        _target(
-            "recipe_env_steps_per_s_vs_sb3",
-            ebp["vs_sb3"]["env_steps_per_s"],
-            ">=",
-            1.5,
-            "recipe = ebp arm (the recipe's default sampler)",
-        ),
-        _target(
-            "recipe_updates_per_s_vs_sb3",
-            ebp["vs_sb3"]["updates_per_s"],
-            ">=",
-            1.5,
-            "recipe = ebp arm; updates/s include sampling on both sides",
-        ),
-    ]
+    add_ratios(results, peer)
+    targets = overhead_targets(results["ebp"])
     cfg = arms[0].cfg
     return {
         "meta": {
@@ -195,6 +162,47 @@ def build_report(args, sched, arms, sb3, load_before, wall_s, torch_threads: int
         },
         "targets": targets,
     }
+
+
+def add_ratios(results: dict, peer: dict) -> None:
+    """Each arm's phase times against uniform HER's, and its speeds against SB3's (``peer``)."""
+    base = results["uniform"]
+    for rec in results.values():
+        rec["ratio_to_uniform"] = {
+            p: rec["seconds_per_epoch"][p] / base["seconds_per_epoch"][p]
+            for p in (*PHASES, "total")
+        }
+        rec["ratio_to_uniform_median_cycle"] = (
+            rec["median_cycle_s"]["total"] / base["median_cycle_s"]["total"]
+        )
+        rec["vs_sb3"] = {k: rec[k] / peer[k] for k in ("env_steps_per_s", "updates_per_s")}
+
+
+def overhead_targets(ebp: dict) -> list[dict]:
+    """The issue's targets, read off the EBP arm (the recipe's default sampler)."""
+    return [
+        _target(
+            "ebp_epoch_time_vs_uniform",
+            ebp["ratio_to_uniform"]["total"],
+            "<=",
+            1.05,
+            "paper Table 2: EBP 0.97-1.02x HER",
+        ),
+        _target(
+            "recipe_env_steps_per_s_vs_sb3",
+            ebp["vs_sb3"]["env_steps_per_s"],
+            ">=",
+            1.5,
+            "recipe = ebp arm (the recipe's default sampler)",
+        ),
+        _target(
+            "recipe_updates_per_s_vs_sb3",
+            ebp["vs_sb3"]["updates_per_s"],
+            ">=",
+            1.5,
+            "recipe = ebp arm; updates/s include sampling on both sides",
+        ),
+    ]
 
 
 def print_report(report: dict) -> None:

@@ -22,78 +22,70 @@ def _get(results: dict, system: str, n: int, *path):
 
 def evaluate_targets(results: dict, n: int, small_b: int, large_b: int) -> list[dict]:
     """The issue's targets, for each of the project's systems, at buffer n."""
-
-    def tput(system, b):
-        return _get(results, system, n, "batches", str(b), "transitions_per_s")
-
-    def ratio(a, b):
-        return None if a is None or b is None else a / b
-
     targets = []
     for system in PROJECT_SYSTEMS:
-        label = LABELS[system]
-        rows = [
-            (
-                f"{label} N={n} B={small_b}: throughput vs TorchRL HERReplayBuffer",
-                ">=",
-                2.0,
-                ratio(tput(system, small_b), tput("torchrl_her", small_b)),
-            ),
-            (
-                f"{label} N={n} B={small_b}: throughput vs SB3 HerReplayBuffer",
-                ">=",
-                10.0,
-                ratio(tput(system, small_b), tput("sb3_her", small_b)),
-            ),
-            (
-                f"{label} N={n} B={small_b}: throughput vs TDRB+RandomSampler",
-                ">=",
-                0.8,
-                ratio(tput(system, small_b), tput("tdrb_random", small_b)),
-            ),
-            (
-                f"{label} N={n} B={small_b}: throughput vs TDRB+RandomSampler on the same storage",
-                "info",
-                None,
-                ratio(tput(system, small_b), tput("tdrb_index_select", small_b)),
-            ),
-            (
-                f"{label} N={n} B={large_b}: sample time vs gather floor",
-                "<=",
-                3.0,
-                _get(results, system, n, "batches", str(large_b), "time_ratio_to_floor"),
-            ),
-            (
-                f"{label} N={n} B={small_b}: first sample after a write vs warm",
-                "<=",
-                2.0,
-                _get(results, system, n, "batches", str(small_b), "after_write", "first_to_warm"),
-            ),
-            (
-                f"{label} N={n}: insert rate vs plain TDRB extend",
-                ">=",
-                0.8,
-                _get(results, system, n, "insert", "ratio_to_plain_extend"),
-            ),
-        ]
-        for target, op, threshold, value in rows:
-            if threshold is None:
-                status = "info"  # no target: shown beside the targets
-            elif value is None:
-                status = "N/A"
-            else:
-                met = value >= threshold if op == ">=" else value <= threshold
-                status = "PASS" if met else "MISS"
+        for target, op, threshold, value in target_rows(results, system, n, small_b, large_b):
             targets.append(
                 {
                     "target": target,
                     "op": op,
                     "threshold": threshold,
                     "value": value,
-                    "status": status,
+                    "status": target_status(op, threshold, value),
                 }
             )
     return targets
+
+
+def target_rows(results: dict, system: str, n: int, small_b: int, large_b: int) -> list[tuple]:
+    """``(target, op, threshold, value)`` of one system: throughput against the peers at
+    ``small_b``, the gather floor at ``large_b``, the first sample after a write, inserts."""
+
+    def vs(peer):  # throughput ratio to a peer at small_b
+        ours = _get(results, system, n, "batches", str(small_b), "transitions_per_s")
+        theirs = _get(results, peer, n, "batches", str(small_b), "transitions_per_s")
+        return None if ours is None or theirs is None else ours / theirs
+
+    label = f"{LABELS[system]} N={n}"
+    after_write = _get(results, system, n, "batches", str(small_b), "after_write", "first_to_warm")
+    return [
+        (
+            f"{label} B={small_b}: throughput vs TorchRL HERReplayBuffer",
+            ">=",
+            2.0,
+            vs("torchrl_her"),
+        ),
+        (f"{label} B={small_b}: throughput vs SB3 HerReplayBuffer", ">=", 10.0, vs("sb3_her")),
+        (f"{label} B={small_b}: throughput vs TDRB+RandomSampler", ">=", 0.8, vs("tdrb_random")),
+        (
+            f"{label} B={small_b}: throughput vs TDRB+RandomSampler on the same storage",
+            "info",
+            None,
+            vs("tdrb_index_select"),
+        ),
+        (
+            f"{label} B={large_b}: sample time vs gather floor",
+            "<=",
+            3.0,
+            _get(results, system, n, "batches", str(large_b), "time_ratio_to_floor"),
+        ),
+        (f"{label} B={small_b}: first sample after a write vs warm", "<=", 2.0, after_write),
+        (
+            f"{label}: insert rate vs plain TDRB extend",
+            ">=",
+            0.8,
+            _get(results, system, n, "insert", "ratio_to_plain_extend"),
+        ),
+    ]
+
+
+def target_status(op: str, threshold, value) -> str:
+    if threshold is None:
+        return "info"  # no target: shown beside the targets
+    if value is None:
+        return "N/A"
+    met = value >= threshold if op == ">=" else value <= threshold
+    return "PASS" if met else "MISS"
 
 
 def print_tables(results: dict, sizes: list[int], batch_sizes: list[int], targets: list[dict]):

@@ -45,7 +45,6 @@ from utils import (  # first: the quiet start and the MuJoCo check, before torch
     resolve_threads,
     seed_everything,
     updates_per_cycle,
-    worker_episodes,
 )
 
 # isort: split
@@ -65,7 +64,7 @@ from workers import (
     WorkerFailure,
     check_collector_config,
     collect,
-    make_collector,
+    make_collectors,
     number_episodes,
     shutdown,
 )
@@ -105,26 +104,6 @@ def epoch_metrics(cfg, progress, rb, learner, test, reward_fn) -> dict[str, floa
             rb, learner.abs_td_error, max_trajectories=cfg.analysis.trajectories, generator=draw
         )["pearson_r"]
     return metrics
-
-
-def make_collectors(cfg, exploration_policy, actor, device):
-    """The training collector (``episodes_per_cycle`` episodes a worker with exploration) and
-    the evaluator (``eval_episodes`` deterministic ones)."""
-    collector = make_collector(
-        cfg,
-        exploration_policy,
-        episodes=worker_episodes(cfg, "episodes_per_cycle"),
-        deterministic=False,
-        device=device,
-    )
-    evaluator = make_collector(
-        cfg,
-        actor,
-        episodes=worker_episodes(cfg, "eval_episodes"),
-        deterministic=True,
-        device=device,
-    )
-    return collector, evaluator
 
 
 def train_cycle(

@@ -138,51 +138,61 @@ def report_env(
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for arm in arms:
-        grid, mean, std = curves[arm]
-        best = np.mean([run["success"].max() for run in runs[arm]])
-        last = [run["success"][-LAST:].mean() for run in runs[arm]]
-        at_common = [np.interp(common, run["steps"], run["success"]) for run in runs[arm]]
-        reach = steps_to_reach(grid, mean, base_final)
-        if not base_final > 0:
-            efficiency = "–"
-        elif np.isnan(reach):
-            efficiency = "not reached"
-        else:
-            efficiency = f"{base_steps / reach:.2f}×"
-        epoch_s = np.mean([np.median(run["epoch_s"]) for run in runs[arm]])
-        statuses = ", ".join(f"{run['seed']} {run['status']}" for run in runs[arm])
-        r_values = [run["energy_td_r"][1] for run in runs[arm] if "energy_td_r" in run]
-        r_values = [values for values in r_values if values.size]  # none within the epochs
-        r = f"{np.mean([v[len(v) // 2] for v in r_values]):.2f}" if r_values else "–"
-        solved = [r["at_reset"][1][-LAST:] for r in runs[arm] if "at_reset" in r]
-        solved = [values.mean() for values in solved if values.size]
-        solved = f"{np.mean(solved):.3f} ({len(solved)} runs)" if solved else "–"
-        cells = [
-            LABELS.get(arm, arm),
-            f"{len(runs[arm])} ({statuses})",
-            f"{mean[-1]:.3f} ± {std[-1]:.3f} @ {grid[-1]:.0f}",
-            f"{np.mean(last):.3f} ± {np.std(last):.3f}",
-            solved,
-            f"{best:.3f}",
-            f"{np.mean(at_common):.3f} ± {np.std(at_common):.3f}",
-            efficiency,
-            f"{epoch_s:.1f}",
-            f"{epoch_s / base_epoch:.2f}×",
-            r,
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
+        cells = arm_cells(runs[arm], curves[arm], common, base_final, base_steps, base_epoch)
+        lines.append("| " + " | ".join([LABELS.get(arm, arm), *cells]) + " |")
     text = "\n".join(lines) + "\n"
     if budgets is not None:
-        import report_stats
-
-        kept, left_out = report_stats.runs_reaching(runs, max(budgets)) if budgets else (runs, [])
-        stats = report_stats.arm_stats(kept, budgets)
-        text += "\n" + report_stats.stats_markdown(stats, env_dir.name)
-        if left_out:
-            text += f"\nLeft out of these statistics, short of {max(budgets):.0f} env steps: "
-            text += ", ".join(left_out) + ".\n"
-        report_stats.plot_stats(stats, env_dir.name, out_dir / env_dir.name / "stats.png")
+        text += stats_section(runs, budgets, env_dir.name, out_dir)
     (out_dir / env_dir.name / "report.md").write_text(text)
+    return text
+
+
+def arm_cells(runs, curve, common, base_final, base_steps, base_epoch) -> list[str]:
+    """The table's cells of one arm (its ``runs`` and mean ``curve``), after its label."""
+    grid, mean, std = curve
+    best = np.mean([run["success"].max() for run in runs])
+    last = [run["success"][-LAST:].mean() for run in runs]
+    at_common = [np.interp(common, run["steps"], run["success"]) for run in runs]
+    reach = steps_to_reach(grid, mean, base_final)
+    if not base_final > 0:
+        efficiency = "–"
+    elif np.isnan(reach):
+        efficiency = "not reached"
+    else:
+        efficiency = f"{base_steps / reach:.2f}×"
+    epoch_s = np.mean([np.median(run["epoch_s"]) for run in runs])
+    statuses = ", ".join(f"{run['seed']} {run['status']}" for run in runs)
+    r_values = [run["energy_td_r"][1] for run in runs if "energy_td_r" in run]
+    r_values = [values for values in r_values if values.size]  # none within the epochs
+    r = f"{np.mean([v[len(v) // 2] for v in r_values]):.2f}" if r_values else "–"
+    solved = [run["at_reset"][1][-LAST:] for run in runs if "at_reset" in run]
+    solved = [values.mean() for values in solved if values.size]
+    solved = f"{np.mean(solved):.3f} ({len(solved)} runs)" if solved else "–"
+    return [
+        f"{len(runs)} ({statuses})",
+        f"{mean[-1]:.3f} ± {std[-1]:.3f} @ {grid[-1]:.0f}",
+        f"{np.mean(last):.3f} ± {np.std(last):.3f}",
+        solved,
+        f"{best:.3f}",
+        f"{np.mean(at_common):.3f} ± {np.std(at_common):.3f}",
+        efficiency,
+        f"{epoch_s:.1f}",
+        f"{epoch_s / base_epoch:.2f}×",
+        r,
+    ]
+
+
+def stats_section(runs, budgets: list[float], env: str, out_dir: Path) -> str:
+    """The rliable statistics at ``budgets`` env steps (``report_stats``), and its plot."""
+    import report_stats
+
+    kept, left_out = report_stats.runs_reaching(runs, max(budgets)) if budgets else (runs, [])
+    stats = report_stats.arm_stats(kept, budgets)
+    text = "\n" + report_stats.stats_markdown(stats, env)
+    if left_out:
+        text += f"\nLeft out of these statistics, short of {max(budgets):.0f} env steps: "
+        text += ", ".join(left_out) + ".\n"
+    report_stats.plot_stats(stats, env, out_dir / env / "stats.png")
     return text
 
 

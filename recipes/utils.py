@@ -148,9 +148,7 @@ def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> 
     """Checks the preset ``env_cfg`` against the live env before any training work.
 
     Goal size, horizon and ``dt`` must match, the energy slices must fit the goal, and
-    ``reward_fn`` must reproduce the env's own ``compute_reward`` on the goals of a random
-    episode, on hindsight goals a few steps ahead and on goals moved 1 mm to 1 m away (so
-    successes and failures on both sides of the thresholds are compared).
+    ``reward_fn`` must reproduce the env's own ``compute_reward`` (:func:`check_reward_fn`).
     """
     hint = (
         f"env={env_cfg.name} is the preset for {env_cfg.id}; pick the preset of your task "
@@ -177,10 +175,15 @@ def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> 
             f"{env_cfg.id} has episodes of {horizon} steps but env.horizon={env_cfg.horizon}: "
             f"{hint}."
         )
+    check_reward_fn(env, env_cfg, reward_fn, hint)
+
+
+def check_reward_fn(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable, hint: str):
+    """``reward_fn`` against the env's own ``compute_reward`` on the goals of a random episode,
+    on hindsight goals 1, 2, 4, ... steps ahead and on goals moved 1 mm to 1 m away from the
+    achieved position: distances on both sides of every threshold."""
     rollout = env.rollout(env_cfg.horizon, break_when_any_done=False)
     achieved = rollout["next", "achieved_goal"]  # [T, G]
-    # the real goals, hindsight goals 1, 2, 4, ... steps ahead, and goals moved away from the
-    # achieved position by 1 mm to 1 m: distances on both sides of every threshold
     moved = achieved.clone()
     pos = slice(*env_cfg.energy.pos)
     direction = torch.nn.functional.normalize(torch.randn_like(moved[:, pos]), dim=-1)
@@ -192,6 +195,7 @@ def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> 
     ]
     achieved, goal = (torch.cat(column) for column in zip(*pairs, strict=True))
     ours = reward_fn(achieved, goal).reshape(-1)
+    unwrapped = gym_env(env)
     theirs = torch.as_tensor(
         np.array(
             [

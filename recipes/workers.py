@@ -25,7 +25,7 @@ from torchrl.collectors.distributed import RayCollector
 from torchrl.envs import SerialEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.weight_update import SharedMemWeightSyncScheme
-from utils import env_maker, resolve_threads
+from utils import env_maker, resolve_threads, worker_episodes
 
 from torchrl_ebp.trajectories import episode_starts
 
@@ -121,6 +121,20 @@ def make_collector(
         num_threads=resolve_threads(cfg.threads),  # of this process; each worker gets one
         weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
         **local,
+    )
+
+
+def make_collectors(
+    cfg: DictConfig, exploration_policy: TensorDictModule, actor: TensorDictModule, device
+) -> tuple[AnyCollector, AnyCollector]:
+    """The training collector (``episodes_per_cycle`` episodes a worker with exploration) and
+    the evaluator (``eval_episodes`` deterministic ones) of :func:`make_collector`."""
+    roles = ((exploration_policy, "episodes_per_cycle", False), (actor, "eval_episodes", True))
+    return tuple(
+        make_collector(
+            cfg, policy, episodes=worker_episodes(cfg, key), deterministic=det, device=device
+        )
+        for policy, key, det in roles
     )
 
 
