@@ -92,10 +92,10 @@ def update_costs(quick: bool, env: str, threads: str, rounds: int) -> tuple[dict
 
     threads = threads if threads == "auto" else int(threads)
     sched = dict(QUICK) if quick else dict(FULL, env=env)
-    arms = {a: RecipeArm("ebp", sched | {"algo": a, "threads": threads}, seed=1) for a in ALGOS}
+    arms, batches = {}, {}
     try:
-        batches = {}
-        for algo, arm in arms.items():
+        for algo in ALGOS:
+            arm = arms[algo] = RecipeArm("ebp", sched | {"algo": algo, "threads": threads}, seed=1)
             arm.cycle(timed=False)
             batches[algo] = arm.rb.sample()
         flops = {algo: count_flops(arm.learner, batches[algo]) for algo, arm in arms.items()}

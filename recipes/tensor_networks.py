@@ -107,7 +107,8 @@ class TensorGaussianActor:
     """SAC's ``a ~ π(·|o, g)`` and ``log π(a|o, g)``: ``[μ, σ]`` of the MLP by the
     ``NormalParamExtractor``, then one reparameterised draw of the actor's ``TanhNormal`` with
     its bounds, scored as ``SACLoss`` scores it (:func:`tanh_normal_rsample_and_log_prob`): the
-    same draw for the same random state. The bounds are read once, here."""
+    same draw for the same random state. Whether the bounds are ``[-1, 1]`` (no affine part) is
+    read once, here: no host sync a call."""
 
     def __init__(self, actor: TensorDictSequential):
         net, prob = _children(actor, (TensorDictSequential, SafeProbabilisticModule), "SAC actor")
@@ -135,26 +136,28 @@ class TensorGaussianActor:
             mlp.module,
             extract.module,
         )
-        self._bounds = _affine_bounds(kwargs.get("low", -1.0), kwargs.get("high", 1.0))
+        self._kwargs = prob.distribution_kwargs  # the bounds, read per call as get_dist does
+        low, high = _bounds(self._kwargs, torch.device("cpu"))
+        if not (high > low).all():
+            raise ValueError(f"tensor_networks: the SAC actor's bounds {low} .. {high} are empty.")
+        self._affine = bool((high != 1.0).any() or (low != -1.0).any())  # TanhNormal's test, once
 
     def __call__(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc, scale = self._extract(self._mlp(self._obs(obs), self._goal(goal)))
-        bounds = self._bounds
-        if bounds is not None and bounds[0].device != loc.device:  # as TanhNormal moves them
-            bounds = self._bounds = tuple(t.to(loc.device) for t in bounds)
+        bounds = None
+        if self._affine:  # TanhNormal's affine part, on loc's device as it computes it
+            low, high = _bounds(self._kwargs, loc.device)
+            half = (high - low) / 2
+            bounds = (high + low) / 2, half, torch.abs(half).log()
         return tanh_normal_rsample_and_log_prob(loc, scale, bounds)
 
 
-def _affine_bounds(low, high) -> tuple[torch.Tensor, ...] | None:
-    """TanhNormal's affine part, ``(mid, half, log|half|)``, or None where it has none (its
-    bounds are [-1, 1])."""
-    low, high = torch.as_tensor(low), torch.as_tensor(high)
-    if not (high > low).all():
-        raise ValueError(f"tensor_networks: the SAC actor's bounds {low} .. {high} are empty.")
-    if not ((high != 1.0).any() or (low != -1.0).any()):
-        return None
-    half = (high - low) / 2
-    return (high + low) / 2, half, torch.abs(half).log()
+def _bounds(kwargs: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """``low, high`` of a ``TanhNormal``'s kwargs (its defaults -1, 1) on ``device``."""
+    return tuple(
+        torch.as_tensor(kwargs.get(key, default)).to(device)
+        for key, default in (("low", -1.0), ("high", 1.0))
+    )
 
 
 class TensorTwinCritics:
@@ -192,7 +195,10 @@ class TensorTwinCritics:
             if isinstance(layer, tuple):
                 weight, bias = params.get(layer[0]), params.get(layer[1])
                 h = torch.matmul(h, weight.transpose(-1, -2))
-                h += bias.unsqueeze(-2)  # in place: the same sums, one [K, B, out] less
+                if h.dtype == bias.dtype:  # in place: the same sums, one [K, B, out] less
+                    h += bias.unsqueeze(-2)
+                else:  # bf16 autocast: the sum promotes to the bias's fp32, as vmap's does
+                    h = h + bias.unsqueeze(-2)
             elif type(layer) is nn.ReLU:
                 h = torch.relu_(h)  # in place, as above (the sum's backward does not read it)
             else:

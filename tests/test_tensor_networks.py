@@ -236,6 +236,15 @@ def test_tensor_twin_critics_are_the_critic_under_each_parameter_set():
         with stacked.data[k].to_module(critic):
             expected = critic(data.select(*twins.in_keys).clone())["state_action_value"]
         torch.testing.assert_close(q[k], expected, rtol=1e-6, atol=1e-6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # precision=bf16: the bias adds promote
+        q16 = twins(stacked.data, *read(data, twins.in_keys))
+        obs, goal = norms[0](data["observation"]), norms[1](data["desired_goal"])
+        h = torch.cat([obs, goal, data["action"] / 1.5], -1)  # the critic's rescale by max_u
+        for i in range(3):  # out of place, as vmap's linear
+            layer = stacked.data.get(("module", "3", "module")).get(str(2 * i))
+            h = torch.matmul(h, layer["weight"].mT) + layer["bias"].unsqueeze(-2)
+            h = h.relu() if i < 2 else h
+    assert q16.dtype == torch.float32 and torch.equal(q16, h)
     critic.module[3].module[1] = torch.nn.LayerNorm(16)  # a layer with state, in place of a ReLU
     with pytest.raises(TypeError, match="the critic's MLP holds a LayerNorm"):
         TensorTwinCritics(critic)
