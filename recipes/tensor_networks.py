@@ -88,7 +88,8 @@ def tanh_normal_rsample_and_log_prob(loc, scale, bounds=None):
     """``a = mid + half·tanh(u)``, ``u = μ + σ·ε``, ``ε ~ N(0, 1)``, and ``log π(a) = Σ log N(u; μ,
     σ) − Σ log|da/du|``: ``TanhNormal(μ, σ, low, high).rsample_and_log_prob()`` (what
     ``SACLoss`` calls) written out, op for op, without building the distribution. ``bounds``:
-    ``(mid, half, log|half|)`` where the bounds are not ``[-1, 1]`` (its affine part), else None.
+    ``(low, high)`` on ``loc``'s device where they are not ``[-1, 1]`` (its affine part, with
+    ``mid``, ``half`` computed as it computes them), else None.
     ``tests/test_tensor_networks.py`` checks the draw, the log-prob and their gradients against
     ``TanhNormal``'s own, bit for bit."""
     eps = torch.empty(loc.shape, dtype=loc.dtype, device=loc.device).normal_()  # Normal.rsample
@@ -96,10 +97,11 @@ def tanh_normal_rsample_and_log_prob(loc, scale, bounds=None):
     action = safetanh_noeps(u)  # SafeTanhTransform
     log_normal = -((u - loc) ** 2) / (2 * scale**2) - scale.log() - math.log(math.sqrt(2 * math.pi))
     log_det = 2.0 * (math.log(2.0) - u - softplus(-2.0 * u))  # TanhTransform's
-    if bounds is not None:
-        mid, half, log_half = bounds
-        action = mid + half * action  # AffineTransform
-        log_det = log_det + log_half.expand(u.shape)
+    if bounds is not None:  # AffineTransform(loc=(high + low) / 2, scale=(high - low) / 2)
+        low, high = bounds
+        half = (high - low) / 2
+        action = (high + low) / 2 + half * action
+        log_det = log_det + torch.abs(half).log().expand(u.shape)
     return action, log_normal.sum(-1) - log_det.sum(-1)
 
 
@@ -144,11 +146,7 @@ class TensorGaussianActor:
 
     def __call__(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc, scale = self._extract(self._mlp(self._obs(obs), self._goal(goal)))
-        bounds = None
-        if self._affine:  # TanhNormal's affine part, on loc's device as it computes it
-            low, high = _bounds(self._kwargs, loc.device)
-            half = (high - low) / 2
-            bounds = (high + low) / 2, half, torch.abs(half).log()
+        bounds = _bounds(self._kwargs, loc.device) if self._affine else None  # as TanhNormal
         return tanh_normal_rsample_and_log_prob(loc, scale, bounds)
 
 
