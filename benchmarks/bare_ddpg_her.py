@@ -15,6 +15,7 @@ Details: docs/benchmarks.md (The learning loop).
 from __future__ import annotations
 
 import copy
+import json
 import sys
 import time
 from pathlib import Path
@@ -25,17 +26,27 @@ import numpy as np
 import torch
 from torch import nn
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+from evaluation import fixed_eval_seeds, is_eval_epoch, object_moved  # noqa: E402
+
 gymnasium.register_envs(gymnasium_robotics)
 
 
-def mlp(inputs: int, outputs: int, hidden=(256, 256, 256)) -> nn.Sequential:
+INITS = ("xavier", "default")
+
+
+def mlp(inputs: int, outputs: int, hidden=(256, 256, 256), init: str = "xavier") -> nn.Sequential:
+    """ReLU MLP; ``init="xavier"``: every layer Xavier-uniform with zero biases (the recipe's);
+    ``"default"``: PyTorch's ``nn.Linear`` init, as the public implementations keep."""
+    if init not in INITS:
+        raise ValueError(f"init={init!r}: expected one of {INITS}.")
     layers, width = [], inputs
     for h in hidden:
         layers += [nn.Linear(width, h), nn.ReLU()]
         width = h
     layers.append(nn.Linear(width, outputs))
     for layer in layers:
-        if isinstance(layer, nn.Linear):
+        if isinstance(layer, nn.Linear) and init == "xavier":
             nn.init.xavier_uniform_(layer.weight)
             nn.init.zeros_(layer.bias)
     return nn.Sequential(*layers)
@@ -109,6 +120,7 @@ class BareDDPGHER:
         action_l2=1.0,
         threshold=0.05,
         seeding="episode",
+        init="xavier",
     ):
         torch.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
@@ -138,12 +150,15 @@ class BareDDPGHER:
         self.u = torch.zeros(self.size, horizon, self.A)
         self.stored = 0  # episodes written so far (ring buffer of episodes)
         self.o_norm, self.g_norm = Normalizer(self.O), Normalizer(self.G)
-        self.actor, self.critic = mlp(self.O + self.G, self.A), mlp(self.O + self.G + self.A, 1)
+        self.actor = mlp(self.O + self.G, self.A, init=init)
+        self.critic = mlp(self.O + self.G + self.A, 1, init=init)
         self.actor_t, self.critic_t = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
         # fused: as the recipe's optimizer (torch's fastest Adam on CPU)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
         self.times: dict[str, list[float]] = {"collect": [], "sample": [], "update": []}
+        self.moved: list[torch.Tensor] = []  # per training episode: the object moved > 1 cm
+        self.env_id, self.fixed_env = env_id, None  # the common evaluation set's env, made on use
 
     # ---- acting ------------------------------------------------------------------------------
     def pi(self, actor, o, g) -> torch.Tensor:
@@ -164,8 +179,9 @@ class BareDDPGHER:
         return u.numpy()
 
     def rollout(self, envs, n_episodes: int, explore: bool):
-        """``n_episodes`` whole episodes: obs/ag ``[n, T+1, ·]``, g ``[n, T, G]``, u, success."""
-        out = {"obs": [], "ag": [], "g": [], "u": [], "success": []}
+        """``n_episodes`` whole episodes: obs/ag ``[n, T+1, ·]``, g ``[n, T, G]``, u, success
+        and whether each started solved (``at_reset``)."""
+        out = {"obs": [], "ag": [], "g": [], "u": [], "success": [], "at_reset": []}
         if self.seeding == "recipe":  # as recipes/workers.collect: one seeded reset per batch
             base = self.seed + (self.env_steps if explore else 10**9 + self.tests)
             envs.reset(seed=base)
@@ -176,6 +192,7 @@ class BareDDPGHER:
             else:
                 ob, _ = envs.reset(seed=self.seed * 10**6 + self.resets * envs.num_envs)
             obs, ag, g, u = [ob["observation"]], [ob["achieved_goal"]], [], []
+            out["at_reset"].append(self.solved(ob["achieved_goal"], ob["desired_goal"]))
             for _ in range(self.T):
                 g.append(ob["desired_goal"])
                 action = self.act(
@@ -190,11 +207,45 @@ class BareDDPGHER:
             for key, seq in (("obs", obs), ("ag", ag), ("g", g), ("u", u)):
                 out[key].append(torch.from_numpy(np.stack(seq, 1)).float())
             out["success"].append(torch.as_tensor(info["is_success"], dtype=torch.float32))
+        out = {k: torch.cat(v) for k, v in out.items()}
         if explore:
             self.env_steps += n_episodes * self.T
+            self.moved.append(self.object_moved(out["ag"]))
         else:
             self.tests += 1
-        return {k: torch.cat(v) for k, v in out.items()}
+        return out
+
+    def solved(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> torch.Tensor:
+        """``[n]`` float: reward 0 (within the threshold), as the recipe's ``reward_fn == 0``."""
+        distance = np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1)
+        return torch.as_tensor(distance <= self.threshold, dtype=torch.float32).reshape(-1)
+
+    def object_moved(self, ag: torch.Tensor) -> torch.Tensor:
+        """``[n]`` bool of episodes ``ag`` ``[n, T+1, G]``: the recipe's ``train/object_moved``."""
+        n = ag.shape[0]
+        episode = torch.arange(n).repeat_interleave(self.T)
+        return object_moved(
+            ag[:, :-1].reshape(n * self.T, -1), ag[:, 1:].reshape(n * self.T, -1), episode, n
+        )
+
+    def test_fixed_set(self, seeds: list[int]) -> tuple[float, float]:
+        """``(success, success_at_reset)`` on the common evaluation set: one env, each episode
+        reset with its seed, deterministic actions (as the recipe's ``evaluate_fixed_set``)."""
+        if self.fixed_env is None:
+            self.fixed_env = gymnasium.make(self.env_id)
+        success, at_reset = [], []
+        for seed in seeds:
+            ob, _ = self.fixed_env.reset(seed=seed)
+            at_reset.append(self.solved(ob["achieved_goal"], ob["desired_goal"]))
+            for _ in range(self.T):
+                action = self.act(
+                    torch.from_numpy(ob["observation"]).float()[None],
+                    torch.from_numpy(ob["desired_goal"]).float()[None],
+                    explore=False,
+                )
+                ob, _, _, _, info = self.fixed_env.step(action[0])
+            success.append(float(info["is_success"]))
+        return float(np.mean(success)), float(torch.cat(at_reset).double().mean())
 
     # ---- storing and sampling ----------------------------------------------------------------
     def store(self, ep) -> None:
@@ -267,9 +318,15 @@ class BareDDPGHER:
         for phase, seconds in (("collect", t1 - t0), ("sample", sample), ("update", update)):
             self.times[phase].append(seconds)
 
-    def test(self) -> float:
+    def test(self) -> tuple[float, float]:
+        """``(success, success_at_reset)`` of the epoch's ``eval_episodes`` test episodes."""
         ep = self.rollout(self.eval_envs, self.eval_episodes, explore=False)
-        return float(ep["success"].mean())
+        return float(ep["success"].mean()), float(ep["at_reset"].double().mean())
+
+    def moved_share(self) -> float:
+        """The share of the training episodes since the last call that moved the object."""
+        moved, self.moved = torch.cat(self.moved), []
+        return float(moved.float().mean())
 
     NETS = ("actor", "critic", "actor_t", "critic_t", "actor_opt", "critic_opt")
 
@@ -310,15 +367,18 @@ class BareDDPGHER:
     def close(self) -> None:
         self.envs.close()
         self.eval_envs.close()
+        if self.fixed_env is not None:
+            self.fixed_env.close()
 
 
 # ---- as a learner: the reference DDPG + HER curve (issue 14) --------------------------------
 
 
 def learn(args) -> None:
-    """``args.epochs`` epochs of ``args.cycles`` cycles, then ``eval_episodes`` test episodes,
-    logged as the recipe's CSV logger does (``out/scalars/<name>.csv``, ``step,value`` rows at
-    the env step of the epoch's end) and checkpointed; run again to resume."""
+    """``args.epochs`` epochs of ``args.cycles`` cycles, then ``eval_episodes`` test episodes
+    (and every ``--eval-every`` epochs the common evaluation set of ``--fixed-seeds``
+    episodes), logged as the recipe's CSV logger does (``out/scalars/<name>.csv``, ``step,value``
+    rows at the env step of the epoch's end) and checkpointed; run again to resume."""
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     learner = BareDDPGHER(
@@ -331,42 +391,77 @@ def learn(args) -> None:
         gamma=1 - 1 / 50,
         horizon=50,
         seeding=args.seeding,
+        init=args.init,
     )
     epoch, elapsed = 0, 0.0
     if (out / "checkpoint.pt").is_file():
         state = learner.load(out / "checkpoint.pt")
         epoch, elapsed = state["epoch"], state["elapsed"]
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
         from run_logs import truncate_csv
 
         for csv in (out / "scalars").rglob("*.csv"):  # rows logged after it (a kill)
             truncate_csv(csv, state["env_steps"])
-    start = time.perf_counter() - elapsed
+    start, first_epoch = time.perf_counter() - elapsed, epoch
     steps_per_epoch = args.cycles * args.episodes * learner.T
     while epoch < args.epochs:
         for _ in range(args.cycles):
             learner.cycle()
-        success = learner.test()
+        success, at_reset = learner.test()
         epoch += 1
         steps = epoch * steps_per_epoch
-        for name, value in (
-            ("test/success", success),
-            ("time/wall", time.perf_counter() - start),
-            ("progress/epoch", epoch),
-        ):
-            path = out / "scalars" / f"{name}.csv"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with path.open("a") as f:
-                f.write(f"{steps},{float(value)}\n")
+        metrics = {
+            "test/success": success,
+            "test/success_at_reset": at_reset,
+            "train/object_moved": learner.moved_share(),
+        }
+        if args.fixed_seeds and is_eval_epoch(epoch, args.eval_every):
+            fixed = learner.test_fixed_set(fixed_eval_seeds(args.fixed_seeds))
+            metrics["eval/success"], metrics["eval/success_at_reset"] = fixed
+        metrics |= {"time/wall": time.perf_counter() - start, "progress/epoch": epoch}
+        log_scalars(out, steps, metrics)
         learner.checkpoint(
             out / "checkpoint.pt", epoch=epoch, env_steps=steps, elapsed=time.perf_counter() - start
         )
+        write_summary(out, args, epoch, steps, metrics, started=epoch == first_epoch + 1)
         print(
             f"epoch={epoch} steps={steps} success={success:.3f} "
             f"wall={time.perf_counter() - start:.0f}s",
             flush=True,
         )
     learner.close()
+
+
+def write_summary(out: Path, args, epoch: int, steps: int, metrics: dict, started: bool) -> None:
+    """``out/summary.json`` as ``recipes/experiments.py`` writes it: the commands that ran the
+    run (one more at the first epoch of each start: ``started``), ``partial`` until
+    ``args.epochs`` are done, then ``finished``."""
+    path = out / "summary.json"
+    summary = json.loads(path.read_text()) if path.is_file() else {"commands": []}
+    if started:
+        summary["commands"].append(
+            " ".join(["python", "benchmarks/bare_ddpg_her.py", *sys.argv[1:]])
+        )
+    summary.update(
+        status="finished" if epoch >= args.epochs else "partial",
+        env=args.env,
+        seed=args.seed,
+        init=args.init,
+        epochs_planned=args.epochs,
+        epochs_done=epoch,
+        test_success_last=metrics["test/success"],
+        env_steps=steps,
+        wall_s=metrics["time/wall"],
+    )
+    path.write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def log_scalars(out: Path, steps: int, metrics: dict[str, float]) -> None:
+    """Appends a ``steps,value`` row to ``out/scalars/<name>.csv`` for each metric."""
+    for name, value in metrics.items():
+        path = out / "scalars" / f"{name}.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("a") as f:
+            f.write(f"{steps},{float(value)}\n")
 
 
 if __name__ == "__main__":
@@ -386,5 +481,12 @@ if __name__ == "__main__":
         default="episode",
         help="env resets: each seeded, or the recipe's one seeded reset a batch",
     )
+    parser.add_argument(
+        "--init", choices=INITS, default="xavier", help="layer init: the recipe's or PyTorch's"
+    )
+    parser.add_argument(
+        "--fixed-seeds", type=int, default=50, help="the common evaluation set's episodes; 0: off"
+    )
+    parser.add_argument("--eval-every", type=int, default=5, help="epochs between those")
     parser.add_argument("--out", required=True, help="logs and checkpoint.pt")
     learn(parser.parse_args())

@@ -16,7 +16,7 @@ import torch
 from buffer_checkpoint import load_buffer, remove_unlisted, save_buffer
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from utils import anneal_updates, episode_success
+from utils import anneal_updates, episode_success, moved_share
 
 CHECKPOINT = "checkpoint.pt"
 # Keys (and groups) a resumed run may change; everything else must match the checkpoint's config.
@@ -32,6 +32,7 @@ RESUMABLE_KEYS = (
     "compile",
     "compile_mode",
     "analysis",
+    "eval",
     "collector.backend",
     "collector.num_workers",
     "ray",
@@ -78,11 +79,12 @@ class Progress:
         return cls(**{k: v for k, v in state.items() if k != "episode_energy"})
 
     def add_episodes(self, episodes: TensorDictBase) -> None:
-        """Counters and train success from ``[E·T]`` new frames."""
+        """Counters, train success and the share of episodes that moved the object (logged as
+        ``train/object_moved``) from ``[E·T]`` new frames."""
         done = episodes["next", "done"].reshape(-1)
         self.env_steps += done.numel()
         self.episodes += int(done.sum())
-        self.add(train_success=episode_success(episodes))
+        self.add(train_success=episode_success(episodes), object_moved=moved_share(episodes))
 
 
 def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:

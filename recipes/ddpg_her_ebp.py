@@ -56,6 +56,7 @@ from checkpoints import (
     prepare_run_dir,
     save_checkpoint,
 )
+from evaluation import evaluate_fixed_set, fixed_eval_seeds, is_eval_epoch
 from learners import make_learner
 from omegaconf import DictConfig, OmegaConf
 from ray_cluster import connect_ray, log_placement
@@ -148,7 +149,8 @@ def train_cycle(
 
 
 def evaluate(cfg, evaluator, test_batches, rb, learner, reward_fn, progress) -> dict[str, float]:
-    """The deterministic test episodes that close the epoch, and the epoch's logged scalars."""
+    """The deterministic test episodes that close the epoch, and the epoch's logged scalars
+    (the common evaluation set: :func:`evaluate_common_set`)."""
     test = collect(  # [test episodes of all workers * T]
         evaluator,
         test_batches,
@@ -159,6 +161,16 @@ def evaluate(cfg, evaluator, test_batches, rb, learner, reward_fn, progress) -> 
         env_id=cfg.env.id,
     )
     return epoch_metrics(cfg, progress, rb, learner, test, reward_fn)
+
+
+def evaluate_common_set(cfg, env, actor, reward_fn, progress, device) -> dict[str, float]:
+    """Every ``eval.every`` epochs, the common evaluation set (``eval.fixed_seeds`` seeded
+    resets, the same for every run) with the learner's actor on an env of this process."""
+    if not (cfg.eval.fixed_seeds and is_eval_epoch(progress.epoch + 1, cfg.eval.every)):
+        return {}
+    seeds = fixed_eval_seeds(cfg.eval.fixed_seeds)
+    success, at_reset = evaluate_fixed_set(env, actor, seeds, cfg.env.horizon, reward_fn, device)
+    return {"eval/success": success, "eval/success_at_reset": at_reset}
 
 
 def show_epoch(pbar, progress, metrics) -> None:
@@ -209,7 +221,7 @@ def main(cfg: DictConfig) -> None:
     env = make_env(cfg.env)
     check_env(env, cfg.env, reward_fn)
     actor, exploration_policy, normalizers, learner = make_learner(cfg, env, device)
-    env.close()
+    # env stays open: the common evaluation set runs on it (evaluate_common_set)
     rb = make_replay_buffer(cfg, reward_fn)
     add_energy = make_energy(cfg.env)  # E_traj of collected episodes (TrajectoryEnergy, batch)
 
@@ -256,6 +268,7 @@ def main(cfg: DictConfig) -> None:
 
             # ---- end of epoch: test episodes, log, checkpoint
             metrics = evaluate(cfg, evaluator, test_batches, rb, learner, reward_fn, progress)
+            metrics |= evaluate_common_set(cfg, env, actor, reward_fn, progress, device)
             metrics["time/wall"] = time.perf_counter() - start
             logger.log_metrics(metrics, step=progress.env_steps)
             log_placement(run_dir, progress.epoch + 1, collector, evaluator)  # Ray only
@@ -270,6 +283,7 @@ def main(cfg: DictConfig) -> None:
     finally:
         pbar.close()
         shutdown(collector, evaluator)
+        env.close()
     if interrupt.requested or failure is not None:
         progress.elapsed = time.perf_counter() - start
         stop_with_checkpoint(run_dir, cfg, progress, learner, rb, logger, failure)

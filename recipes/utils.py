@@ -25,6 +25,7 @@ from torchrl_ebp.envs import UnknownEnvError, make_goal_env
 # isort: split
 import numpy as np
 import torch
+from evaluation import object_moved
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
@@ -39,6 +40,7 @@ from torchrl_ebp.trajectories import episode_starts
 from torchrl_ebp.transforms import TrajectoryEnergy
 
 CONFIG_DIR = Path(__file__).parent / "config"
+AG_KEYS = ("achieved_goal", ("next", "achieved_goal"))
 
 
 def compose_config(*overrides: str) -> DictConfig:
@@ -142,6 +144,15 @@ def episode_success(frames: TensorDictBase) -> torch.Tensor:
     step (a float64 tensor: no host sync)."""
     done = frames["next", "done"].reshape(-1)
     return frames["next", "is_success"].reshape(-1)[done].double().mean()
+
+
+def moved_share(frames: TensorDictBase) -> torch.Tensor:
+    """The share of the whole episodes in ``[E·T]`` frames that moved their object by more than
+    1 cm (:func:`evaluation.object_moved`; a float64 tensor)."""
+    first = episode_starts(frames["next", "done"].reshape(-1))
+    episode = first.long().cumsum(0) - 1
+    goals = [frames[key].reshape(episode.shape[0], -1) for key in AG_KEYS]
+    return object_moved(*goals, episode, int(first.sum())).double().mean()
 
 
 def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> None:
@@ -277,6 +288,8 @@ _CONFIG_RANGES = {  # key: (predicate, what it expects)
     "episodes_per_cycle": _int_at_least(1),
     "batches": _int_at_least(1),
     "eval_episodes": _int_at_least(1),
+    "eval.fixed_seeds": _int_at_least(0),
+    "eval.every": _int_at_least(1),
     "batch_size": _int_at_least(1),
     "buffer_size": _int_at_least(1),
     "her.ratio": _FRACTION,

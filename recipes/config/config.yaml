@@ -70,6 +70,11 @@ exploration:
   noise_eps: 0.2          # Gaussian noise std, times max_u
   random_eps: 0.3         # probability of a uniform random action
 
+eval:                     # the common evaluation set (recipes/evaluation.py); may change on resume
+  fixed_seeds: 50         # deterministic episodes from the resets seeded 2e9 + 0 .. 2e9 + N-1: the
+                          # same initial states for every arm, seed, algo and the bare loop; 0: off
+  every: 5                # epochs: logged as eval/success and eval/success_at_reset
+
 analysis:                 # logging only: may change on resume
   energy_td_every: 0      # every N epochs log analysis/energy_td_r, the Pearson r of trajectory
                           # energy vs mean |TD error| per trajectory (paper Fig. 5); 0 = off
