@@ -143,15 +143,15 @@ class HERDDPGLoss(HERLossMixin, DDPGLoss):
         }
 
     def _target_params(self) -> TensorDictBase:
-        return TensorDict(  # the layout of DDPGLoss._cached_target_params, not cached
-            {
-                "module": {
-                    "0": self.target_actor_network_params,
-                    "1": self.target_value_network_params,
-                }
-            },
-            batch_size=self.target_actor_network_params.batch_size,
+        """The target parameters, in the layout of ``DDPGLoss._cached_target_params`` (not
+        cached). Read from the module registry, as ``_share_target_buffers`` reads them:
+        ``__init__`` binds them before :func:`make_loss` associates the ``SoftUpdate``, and
+        ``LossModule.__getattr__`` would warn at every run's start that no updater is
+        associated yet."""
+        actor, value = (
+            self._modules[f"target_{n}_params"] for n in ("actor_network", "value_network")
         )
+        return TensorDict({"module": {"0": actor, "1": value}}, batch_size=actor.batch_size)
 
     def make_value_estimator(self, value_type=None, **hyperparams):
         return self._make_clipped_td0(value_type, hyperparams, self.actor_critic)

@@ -112,12 +112,17 @@ def test_the_recipe_and_the_bare_loop_score_the_same_initial_states():
     bare.close()
 
 
-def test_a_recipe_run_logs_the_common_set_on_its_schedule_from_its_actor(tmp_path):
+def test_a_recipe_run_starts_silently_and_logs_the_common_set_on_its_schedule(tmp_path):
+    """Two workers, as the README's main job: no warning at the start (the DDPG loss binds
+    its targets before its SoftUpdate exists, which TorchRL used to warn about once per run),
+    and the common set scored by the learner's actor every ``eval.every`` epochs."""
     run_dir = tmp_path / "run"
     args = ["env=fetch_reach", *TINY, "epochs=2", "eval.every=2", "eval.fixed_seeds=4"]
-    out = run(*args, f"run_dir={run_dir}", "threads=1")
+    out = run(*args, "collector.num_workers=2", f"run_dir={run_dir}", "threads=1")
     assert out.returncode == 0, out.stderr[-3000:]
-    steps = 2 * 3 * 2 * 50  # epochs * cycles * episodes_per_cycle * T
+    start = "\n".join(out.stderr.splitlines()[:20])
+    assert "Warning" not in start and "warn" not in start.lower(), start
+    steps = 2 * 3 * 2 * 2 * 50  # epochs * cycles * episodes_per_cycle * workers * T
     assert [s for s, _ in scalar(run_dir, "eval/success")] == [steps]  # epoch 2 only
     assert len(scalar(run_dir, "train/object_moved")) == 2
     assert all(0 <= v <= 1 for _, v in scalar(run_dir, "train/object_moved"))
