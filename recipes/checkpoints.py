@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from buffer_checkpoint import load_buffer, remove_unlisted, save_buffer
 from omegaconf import DictConfig, OmegaConf
+from run_lock import lock_run_dir
 from tensordict import TensorDictBase
 from utils import anneal_updates, episode_success, moved_share
 
@@ -90,12 +91,15 @@ class Progress:
 def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
     """The run directory and, with ``resume=PATH``, its checkpoint, checked against ``cfg``.
 
-    Raises before any work when ``resume`` has no checkpoint or a different config, and when a
-    fresh run would overwrite one. Writes nothing: the run writes ``run_dir/config.yaml`` once
-    every check has passed, just before it starts.
+    First takes the run directory's lock (:mod:`run_lock`: one process at a time, fresh or
+    resumed; another live one is named in :class:`~run_lock.RunDirInUse`). Raises before any
+    work when ``resume`` has no checkpoint or a different config, and when a fresh run would
+    overwrite one. Writes nothing but the lock file: the run writes ``run_dir/config.yaml``
+    once every check has passed, just before it starts.
     """
     if cfg.resume is None:
         run_dir = Path(cfg.run_dir)
+        lock_run_dir(run_dir)
         if (run_dir / CHECKPOINT).exists():
             raise FileExistsError(
                 f"run_dir={run_dir} already holds a checkpoint: pass resume={run_dir} to continue "
@@ -108,6 +112,8 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
             )
         return run_dir, None
     run_dir = Path(cfg.resume)
+    if run_dir.is_dir():
+        lock_run_dir(run_dir)
     if not (run_dir / CHECKPOINT).is_file():
         what = "does not exist" if not run_dir.exists() else f"has no {CHECKPOINT}"
         raise FileNotFoundError(f"resume={run_dir} {what}: pass the run_dir of an earlier run.")

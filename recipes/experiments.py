@@ -29,6 +29,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from run_lock import lock_holder
+
 ROOT = Path(__file__).resolve().parent.parent
 RECIPE = ROOT / "recipes" / "ddpg_her_ebp.py"
 
@@ -179,6 +181,10 @@ def run(jobs: list[Job], parallel: int) -> int:
     while (todo and not stopping) or running:
         while todo and not stopping and len(running) < parallel:
             job = todo.pop(0)
+            holder = lock_holder(job.run_dir)
+            if holder is not None:  # another chain (or a terminal) runs it now: leave it be
+                print(f"skipped:  {job.name} (run_dir {job.run_dir} is in use by process {holder})")
+                continue
             command = command_for(job)
             job.run_dir.parent.mkdir(parents=True, exist_ok=True)
             log = (job.run_dir.parent / f"{job.run_dir.name}.log").open("a")
