@@ -8,8 +8,10 @@ import dataclasses
 import os
 import random
 import signal
+import sys
 from contextlib import contextmanager
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 import torch
@@ -229,8 +231,9 @@ class GracefulInterrupt:
     """Ctrl-C (SIGINT) or SIGTERM asks the run to stop at the end of the current cycle.
 
     The loop then checkpoints and exits, so a resumed run continues with nothing lost or
-    repeated. A second Ctrl-C aborts at once (without a checkpoint). Collector workers are
-    started under :meth:`ignored` so that the terminal's Ctrl-C does not kill them mid-batch.
+    repeated. A second Ctrl-C aborts at once (:func:`abort`: no checkpoint, the last one stays).
+    Collector workers are started under :meth:`ignored` so that the terminal's Ctrl-C does not
+    kill them mid-batch.
     """
 
     def __init__(self):
@@ -238,7 +241,7 @@ class GracefulInterrupt:
 
     def _handler(self, signum, frame):
         if self.requested:
-            raise KeyboardInterrupt
+            abort(signum)
         self.requested = True
         print(
             f"\n{signal.Signals(signum).name}: stopping after this cycle and checkpointing "
@@ -257,3 +260,36 @@ class GracefulInterrupt:
     def install(self) -> None:
         signal.signal(signal.SIGINT, self._handler)
         signal.signal(signal.SIGTERM, self._handler)
+
+
+def abort(signum: int) -> NoReturn:
+    """Stops the run now, without a checkpoint: every process this one started (collector
+    workers, a local Ray instance) is killed, then this one exits with 130. The run resumes
+    from its last checkpoint, whose logs agree with it as after a ``kill -9``."""
+    print(
+        f"\n{signal.Signals(signum).name} again: aborting without a checkpoint; resume= "
+        "continues from the last one.",
+        file=sys.stderr,
+        flush=True,
+    )
+    for pid in descendants(os.getpid()):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    os._exit(130)
+
+
+def descendants(pid: int) -> list[int]:
+    """The pids of ``pid``'s children, their children and so on (Linux ``/proc``)."""
+    found, todo = [], [pid]
+    while todo:
+        parent = todo.pop()
+        for task in Path(f"/proc/{parent}/task").glob("*"):
+            try:
+                children = [int(c) for c in (task / "children").read_text().split()]
+            except OSError:  # gone meanwhile
+                continue
+            found += children
+            todo += children
+    return found

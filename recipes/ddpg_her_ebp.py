@@ -61,6 +61,7 @@ from learners import make_learner
 from omegaconf import DictConfig, OmegaConf
 from ray_cluster import connect_ray, log_placement
 from run_logs import make_logger, rewind_logs
+from safe_output import protect_output
 from workers import (
     WorkerFailure,
     check_collector_config,
@@ -204,6 +205,7 @@ def stop_with_checkpoint(run_dir, cfg, progress, learner, rb, logger, failure) -
 
 @hydra.main(version_base="1.3", config_path="config", config_name="config")
 def main(cfg: DictConfig) -> None:
+    protect_output()  # a closed pipe (| tee stopped by the same Ctrl-C) must not stop the run
     # ---- run directory, device, seeds: every input error is raised here, before any work
     check_collector_config(cfg)
     check_config(cfg)
@@ -281,9 +283,11 @@ def main(cfg: DictConfig) -> None:
     except WorkerFailure as err:  # nothing of the failed cycle was stored: stop at the last one
         failure = err
     finally:
-        pbar.close()
-        shutdown(collector, evaluator)
-        env.close()
+        try:
+            pbar.close()
+        finally:  # the workers always stop: a process left waiting for them never exits
+            shutdown(collector, evaluator)
+            env.close()
     if interrupt.requested or failure is not None:
         progress.elapsed = time.perf_counter() - start
         stop_with_checkpoint(run_dir, cfg, progress, learner, rb, logger, failure)
