@@ -3,13 +3,13 @@
     python recipes/report.py [results] [-o results] [--epochs 30 | --epochs ENV=N ...]
         [--stats [ENV=B1,B2 ...]]
 
-Reads ``results/<env>/<arm>/seed<k>/`` (written by ``recipes/experiments.py``) and writes,
-per env, ``<env>/curves.png`` (test success against env steps, mean ± std over seeds) and
-``<env>/report.md``, and prints the tables: final, last-5-epochs and best success, success at
-equal env steps, sample efficiency (the paper's measure), wall time per epoch (the paper's
-Table 2) and the energy–TD-error correlation. Every seed that ran is in the means; partial or
-crashed runs are marked. ``--epochs N`` (or ``ENV=N ...`` per env) compares every run over its
-first N epochs.
+Reads ``results/<env>/<arm>/seed<k>/`` (written by ``recipes/experiments.py``), prints the
+tables and, with ``-o DIR``, writes per env ``DIR/<env>/curves.png`` (test success against env
+steps, mean ± std over seeds) and ``DIR/<env>/report.md``. The tables: final, last-5-epochs
+and best success, success at equal env steps, sample efficiency (the paper's measure), wall
+time per epoch (the paper's Table 2) and the energy–TD-error correlation. Every seed that ran
+is in the means; partial or crashed runs are marked. ``--epochs N`` (or ``ENV=N ...`` per env)
+compares every run over its first N epochs.
 
 Details (how each table is computed): docs/recipe.md (Experiments and report).
 """
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import matplotlib
@@ -104,9 +105,13 @@ def plot_curves(curves: dict, runs: dict, env: str, path: Path) -> None:
 
 
 def report_env(
-    env_dir: Path, out_dir: Path, epochs: int | None = None, budgets: list[float] | None = None
+    env_dir: Path,
+    out_dir: Path | None,
+    epochs: int | None = None,
+    budgets: list[float] | None = None,
 ) -> str:
-    """The env's table (and, with ``budgets``, the rliable statistics of ``report_stats``)."""
+    """The env's table (and, with ``budgets``, the rliable statistics of ``report_stats``);
+    with ``out_dir``, also ``out_dir/<env>/`` ``report.md``, ``curves.png`` (and ``stats.png``)."""
     runs = load_runs(env_dir, epochs)
     if not runs:
         return ""
@@ -114,8 +119,9 @@ def report_env(
     common = min(run["steps"][-1] for arm in arms for run in runs[arm])  # equal env steps
     curves = {arm: mean_curve(runs[arm], min(r["steps"][-1] for r in runs[arm])) for arm in arms}
 
-    (out_dir / env_dir.name).mkdir(parents=True, exist_ok=True)
-    plot_curves(curves, runs, env_dir.name, out_dir / env_dir.name / "curves.png")
+    if out_dir is not None:
+        (out_dir / env_dir.name).mkdir(parents=True, exist_ok=True)
+        plot_curves(curves, runs, env_dir.name, out_dir / env_dir.name / "curves.png")
     base = curves.get("uniform")
     base_final = base[1][-1] if base is not None else float("nan")
     base_steps = steps_to_reach(base[0], base[1], base_final) if base is not None else float("nan")
@@ -143,7 +149,8 @@ def report_env(
     text = "\n".join(lines) + "\n"
     if budgets is not None:
         text += stats_section(runs, budgets, env_dir.name, out_dir)
-    (out_dir / env_dir.name / "report.md").write_text(text)
+    if out_dir is not None:
+        (out_dir / env_dir.name / "report.md").write_text(text)
     return text
 
 
@@ -187,12 +194,15 @@ def stats_section(runs, budgets: list[float], env: str, out_dir: Path) -> str:
     import report_stats
 
     kept, left_out = report_stats.runs_reaching(runs, max(budgets)) if budgets else (runs, [])
+    n_runs = sum(len(arm_runs) for arm_runs in kept.values())
+    print(f"{env}: bootstrapping {len(kept)} arms, {n_runs} runs ...", file=sys.stderr, flush=True)
     stats = report_stats.arm_stats(kept, budgets)
     text = "\n" + report_stats.stats_markdown(stats, env)
     if left_out:
         text += f"\nLeft out of these statistics, short of {max(budgets):.0f} env steps: "
         text += ", ".join(left_out) + ".\n"
-    report_stats.plot_stats(stats, env, out_dir / env / "stats.png")
+    if out_dir is not None:
+        report_stats.plot_stats(stats, env, out_dir / env / "stats.png")
     return text
 
 
@@ -201,7 +211,14 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("results", nargs="?", type=Path, default=Path("results"))
-    parser.add_argument("-o", "--out", type=Path, default=None, help="defaults to the results dir")
+    parser.add_argument(
+        "-o",
+        "--out",
+        type=Path,
+        default=None,
+        help="write <env>/report.md, curves.png (and stats.png) here; without it the tables are "
+        "printed only (the committed reports stay as they are unless asked)",
+    )
     parser.add_argument(
         "--epochs",
         nargs="+",
@@ -217,7 +234,7 @@ def main() -> None:
         "env-step budgets per env, e.g. fetch_push=100000,150000; none given: the last common",
     )
     args = parser.parse_args()
-    out = args.out or args.results
+    out = args.out
     env_dirs = sorted(p for p in args.results.iterdir() if p.is_dir())
     epochs = {} if args.epochs is None else epochs_per_env([d.name for d in env_dirs], args.epochs)
     budgets = {}
@@ -229,6 +246,11 @@ def main() -> None:
     for env_dir in env_dirs:
         stats = budgets.get(env_dir.name, []) if args.stats is not None else None
         print(report_env(env_dir, out, epochs.get(env_dir.name), stats))
+    if out is None:
+        print(
+            "(printed only: -o DIR writes report.md and the plots under DIR/<env>/)",
+            file=sys.stderr,
+        )
 
 
 if __name__ == "__main__":

@@ -51,10 +51,26 @@ def runs_reaching(runs: dict[str, list[dict]], budget: float) -> tuple[dict, lis
 
 
 def iqm_per_budget(scores: np.ndarray) -> np.ndarray:
-    """``[budgets]``: the IQM over runs of ``scores`` ``[runs, 1, budgets]`` at each budget."""
-    from rliable import metrics
+    """``[budgets]``: the IQM over runs of ``scores`` ``[runs, 1, budgets]`` at each budget.
 
-    return np.array([metrics.aggregate_iqm(scores[..., k]) for k in range(scores.shape[-1])])
+    rliable's ``aggregate_iqm`` is ``scipy.stats.trim_mean(x, 0.25)``; this is that function's
+    own partition and mean, along the runs axis for every budget at once (one call per budget,
+    through scipy's argument-checking wrapper, made a 5-arm report's bootstraps take minutes).
+    ``tests/test_report_stats.py`` checks it against rliable, bit for bit."""
+    x = scores.reshape(-1, scores.shape[-1])
+    low = int(0.25 * x.shape[0])
+    high = x.shape[0] - low
+    return np.mean(np.partition(x, (low, high - 1), axis=0)[low:high], axis=0)
+
+
+def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
+    """rliable's ``probability_of_improvement`` of one task (``x`` ``[n, 1]``, ``y``
+    ``[m, 1]``): P(X > Y) + P(X = Y) / 2 over every pair of runs, the Mann-Whitney U that
+    rliable gets from ``scipy.stats.mannwhitneyu`` divided by ``n·m`` (exact: U counts pairs
+    and half pairs)."""
+    x, y = x.reshape(-1, 1), y.reshape(1, -1)
+    u = (x > y).sum() + 0.5 * (x == y).sum()
+    return u / (x.size * y.size)
 
 
 def _first_reach(curve: np.ndarray, grid: np.ndarray, level: float) -> float:
@@ -70,7 +86,6 @@ def arm_stats(
     """``{arm: {"iqm": {budget: (point, low, high)}, "reach": {level: (point, low, high)},
     "p_improve": {budget: (point, low, high)}}}`` (P(arm > HER) for every arm but HER)."""
     from rliable import library as rly
-    from rliable import metrics
 
     common = min(run["steps"][-1] for arm_runs in runs.values() for run in arm_runs)
     grid = np.unique(np.concatenate([run["steps"] for r in runs.values() for run in r]))
@@ -98,7 +113,7 @@ def arm_stats(
             for k, budget in enumerate(budgets):
                 pair = {f"{arm},uniform": (at[arm][..., k], at["uniform"][..., k])}
                 p_point, p_ci = rly.get_interval_estimates(
-                    pair, metrics.probability_of_improvement, reps=reps
+                    pair, probability_of_improvement, reps=reps
                 )
                 key = f"{arm},uniform"
                 p_lo, p_hi = np.ravel(p_ci[key])

@@ -58,7 +58,17 @@ def test_runner_resumes_exports_and_report_reads_the_exports(tmp_path):
     assert report.returncode == 0, report.stderr
     assert "| HER | 1 (seed1 finished)" in report.stdout
     assert "| HER+EBP | 1 (seed1 finished)" in report.stdout
-    assert (tmp_path / "results/fetch_reach/curves.png").stat().st_size > 0
+    # printed only: the results (committed, in a project) are left as they were without -o
+    assert not list((tmp_path / "results").rglob("*.md")) + list(
+        (tmp_path / "results").rglob("*.png")
+    )
+    out = tmp_path / "report"
+    command = [sys.executable, "recipes/report.py", str(tmp_path / "results"), "-o", str(out)]
+    written = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert written.returncode == 0, written.stderr
+    assert sorted(p.name for p in (out / "fetch_reach").iterdir()) == ["curves.png", "report.md"]
+    assert (out / "fetch_reach" / "report.md").read_text() + "\n" == written.stdout
+    assert (out / "fetch_reach" / "curves.png").stat().st_size > 0
 
 
 def fake_run(

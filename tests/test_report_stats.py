@@ -70,3 +70,22 @@ def test_runs_short_of_the_largest_budget_are_left_out_and_named():
     assert kept == {"uniform": [full], "ebp": [full]}
     assert left_out == ["HER seed5 (225000)", "bare PyTorch DDPG+HER seed1 (150000)"]
     assert report_stats.runs_reaching(runs, 400_000.0) == (runs, [])
+
+
+def test_the_vectorised_iqm_and_improvement_are_rliables_own_bit_for_bit():
+    """The bootstraps call these 10^4-10^5 times: they are rliable's functions (scipy's
+    ``trim_mean`` per budget, ``mannwhitneyu`` per task) without scipy's per-call wrapper, and
+    must give the same floats, ties included."""
+    from rliable import metrics
+
+    rng = np.random.default_rng(7)
+    for runs, budgets in ((5, 60), (3, 7), (13, 40), (2, 3), (4, 1)):
+        scores = rng.integers(0, 11, size=(runs, 1, budgets)) / 10  # test success: many ties
+        per_budget = [metrics.aggregate_iqm(scores[..., k]) for k in range(budgets)]
+        assert report_stats.iqm_per_budget(scores).tolist() == per_budget
+        other = rng.integers(0, 11, size=(runs + 1, 1)) / 10
+        rliable = metrics.probability_of_improvement(scores[..., 0], other)
+        assert report_stats.probability_of_improvement(scores[..., 0], other) == rliable
+    # by hand: x = 0.5, 0.5 against y = 0.5, 0.2, 0.9: wins 2, ties 2, losses 2 -> 3/6
+    x, y = np.array([[0.5], [0.5]]), np.array([[0.5], [0.2], [0.9]])
+    assert report_stats.probability_of_improvement(x, y) == 0.5
