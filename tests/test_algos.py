@@ -136,6 +136,7 @@ def test_bf16_precision_runs_every_matmul_of_the_update_in_bf16_and_keeps_fp32_w
     )
 
 
+@pytest.mark.slow
 def test_compiled_ddpg_update_trains_the_nets_as_the_eager_update():
     from torch._dynamo.utils import counters
 
@@ -211,7 +212,9 @@ def test_td3_actor_loss_reads_the_first_critic_and_adds_the_action_penalty():
     torch.testing.assert_close(meta["action_penalty"], (td["action"] ** 2).mean())
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compile"])
+@pytest.mark.parametrize(
+    "compiled", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["eager", "compile"]
+)
 def test_td3_updates_the_actor_every_policy_delay_updates_and_the_critics_every_update(compiled):
     """Also under ``compile=true``: the compiled rule must not freeze the first update's branch."""
     cfg, actor, _, learner, batch = build("algo=td3", "algo.policy_delay=3", f"compile={compiled}")

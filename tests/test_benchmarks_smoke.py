@@ -109,6 +109,7 @@ def test_targets_are_evaluated(report):
 TRAINING_SCRIPT = SCRIPT.parent / "training_overhead.py"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_training_overhead_quick_writes_its_schema(tmp_path, workers):
     """benchmarks/training_overhead.py --quick: every arm timed, ratios and targets reported;
@@ -182,6 +183,7 @@ def test_training_overhead_workers_keep_the_one_worker_schedule():
         bare_ddpg_her._vector_envs("FetchReach-v4", 2, "spawn", 2, 4)
 
 
+@pytest.mark.slow
 def test_collector_scaling_quick_writes_its_schema(tmp_path):
     script = SCRIPT.parent / "collector_scaling.py"
     run_quick(script, tmp_path, timeout=600)
@@ -220,6 +222,7 @@ def test_quick_runs_never_write_over_the_committed_results():
     assert machine.output_dir(Path("/tmp/x"), True, "sampler_throughput") == Path("/tmp/x")
 
 
+@pytest.mark.slow
 def test_algo_speed_quick_writes_its_schema(tmp_path):
     script = SCRIPT.parent / "algo_speed.py"
     run_quick(script, tmp_path, timeout=600)
@@ -261,6 +264,7 @@ def test_algo_speed_quick_writes_its_schema(tmp_path):
         assert len(record["rounds"]) == 1 and record["ms_per_update"] == record["rounds"][0] > 0
 
 
+@pytest.mark.slow
 def test_update_paths_quick_writes_its_schema(tmp_path):
     """The five update paths (bound networks, compiled, bf16, DDPGLoss's swaps, bare PyTorch)
     each time a positive ms per update at the quick size."""

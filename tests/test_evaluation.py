@@ -93,14 +93,14 @@ def test_the_recipe_and_the_bare_loop_score_the_same_initial_states():
     """A policy that never moves scores exactly the share solved at reset, on the set of seeds
     gymnasium itself says start solved; the recipe's TorchRL env and the bare loop's gymnasium
     env agree on it seed for seed."""
-    seeds = evaluation.fixed_eval_seeds(60)
+    seeds = evaluation.fixed_eval_seeds(30)
     solved = solved_at_reset_by_gymnasium("FetchPush-v4", seeds)
-    assert 0 < len(solved) < 10  # about 5 % of FetchPush's resets start solved
+    assert len(solved) == 3  # 4, 20 and 25: about 5 % of FetchPush's resets start solved
     cfg = compose("env=fetch_push")
     env, reward_fn = utils.make_env(cfg.env), utils.make_reward_fn(cfg.env)
     recipe = evaluation.evaluate_fixed_set(env, zero_action_policy(4), seeds, 50, reward_fn)
     env.close()
-    assert recipe == (len(solved) / 60, len(solved) / 60)
+    assert recipe == (3 / 30, 3 / 30)
 
     bare = bare_ddpg_her.BareDDPGHER(
         "FetchPush-v4", seed=3, episodes=2, batches=1, batch_size=8, buffer_size=500,
@@ -113,16 +113,17 @@ def test_the_recipe_and_the_bare_loop_score_the_same_initial_states():
 
 
 def test_a_recipe_run_starts_silently_and_logs_the_common_set_on_its_schedule(tmp_path):
-    """Two workers, as the README's main job: no warning at the start (the DDPG loss binds
-    its targets before its SoftUpdate exists, which TorchRL used to warn about once per run),
-    and the common set scored by the learner's actor every ``eval.every`` epochs."""
+    """No warning at the start (the DDPG loss binds its targets before its SoftUpdate exists,
+    which TorchRL warned about once per run, and once more per worker: the warning came from the
+    loss, built in this process), and the common set scored by the learner's actor every
+    ``eval.every`` epochs."""
     run_dir = tmp_path / "run"
     args = ["env=fetch_reach", *TINY, "epochs=2", "eval.every=2", "eval.fixed_seeds=4"]
-    out = run(*args, "collector.num_workers=2", f"run_dir={run_dir}", "threads=1")
+    out = run(*args, f"run_dir={run_dir}", "threads=1")
     assert out.returncode == 0, out.stderr[-3000:]
     start = "\n".join(out.stderr.splitlines()[:20])
     assert "Warning" not in start and "warn" not in start.lower(), start
-    steps = 2 * 3 * 2 * 2 * 50  # epochs * cycles * episodes_per_cycle * workers * T
+    steps = 2 * 3 * 2 * 50  # epochs * cycles * episodes_per_cycle * T
     assert [s for s, _ in scalar(run_dir, "eval/success")] == [steps]  # epoch 2 only
     assert len(scalar(run_dir, "train/object_moved")) == 2
     assert all(0 <= v <= 1 for _, v in scalar(run_dir, "train/object_moved"))

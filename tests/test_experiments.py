@@ -33,6 +33,7 @@ def experiments(tmp_path, epochs):
     return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow  # real recipe runs, resumed
 def test_runner_resumes_exports_and_report_reads_the_exports(tmp_path):
     first = experiments(tmp_path, 1)
     assert first.returncode == 0, first.stdout + first.stderr

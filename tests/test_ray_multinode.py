@@ -35,6 +35,8 @@ import ray_cluster as recipe_ray  # noqa: E402  (recipes/ray_cluster.py)
 pytest.importorskip("ray", reason="the [ray] extra is not installed")
 from ray.cluster_utils import Cluster  # noqa: E402
 
+pytestmark = pytest.mark.slow  # every test here starts a multi-node Ray cluster
+
 LOOPBACK = "127.0.0.1"
 
 

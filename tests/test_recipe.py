@@ -68,6 +68,7 @@ def compose(*overrides: str):
 # ---- end to end ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["ddpg", "td3", "sac"])
 def test_fetch_reach_learns_with_ebp(tmp_path, algo):
     """FetchReach-v4, EBP, one worker: test success >= 0.9 within 4 epochs of 10 cycles, with
@@ -104,6 +105,7 @@ def test_fetch_reach_learns_with_ebp(tmp_path, algo):
     assert plot.returncode == 0 and (tmp_path / "c.png").stat().st_size > 0, plot.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "sampler, workers, algo",
     [("ebp", 1, "ddpg"), ("per", 2, "ddpg"), ("per", 1, "td3"), ("ebp", 1, "sac")],
@@ -156,6 +158,7 @@ def test_interrupted_and_resumed_run_equals_uninterrupted_run(tmp_path, sampler,
     assert scalar(stopped, "progress/env_steps")[-1][0] == 6 * steps_per_cycle
 
 
+@pytest.mark.slow
 def test_compiled_bf16_run_trains_with_per_and_resumes_eager(tmp_path):
     """``compile=true precision=bf16`` end to end with PER (its priorities are the learner's
     float32 |δ|: ``test_algos.py``), and its checkpoint resumes with ``compile=false`` (the
@@ -199,6 +202,7 @@ runpy.run_path({recipe!r}, run_name="__main__")
 """
 
 
+@pytest.mark.slow
 def test_kill_while_checkpointing_leaves_logs_that_agree_with_the_checkpoint(tmp_path):
     """kill -9 after epoch 2 is logged and before its checkpoint: the run resumes from epoch
     1's checkpoint, runs epoch 2 again and its logs equal those of a run never stopped (each
@@ -318,21 +322,19 @@ def test_resume_refuses_bad_paths_and_configs(tmp_path):
     run_dir = tmp_path / "run"
     assert run("env=fetch_reach", "epochs=1", *TINY, f"run_dir={run_dir}").returncode == 0
 
-    missing = run(f"resume={tmp_path / 'nowhere'}")
+    missing = run(f"resume={tmp_path / 'nowhere'}")  # the command line shows the refusal
     assert missing.returncode != 0 and "does not exist" in missing.stderr
+    assert not (tmp_path / "nowhere").exists()
 
-    changed = run("env=fetch_push", "epochs=2", *TINY, f"resume={run_dir}")
-    assert changed.returncode != 0
-    assert (
-        "does not match" in changed.stderr
-        and "env.id: 'FetchReach-v4' (checkpoint)" in changed.stderr
-    )
-
-    finished = run("env=fetch_reach", "epochs=1", *TINY, f"resume={run_dir}")
-    assert finished.returncode != 0 and "has finished its 1 epochs" in finished.stderr
-
-    again = run("env=fetch_reach", "epochs=1", *TINY, f"run_dir={run_dir}")
-    assert again.returncode != 0 and "already holds a checkpoint" in again.stderr
+    # the same checks in-process (prepare_run_dir runs them before any work)
+    with pytest.raises(ValueError, match=r"(?s)does not match.*env.id: 'FetchReach-v4' \(che"):
+        checkpoints.prepare_run_dir(
+            compose("env=fetch_push", "epochs=2", *TINY, f"resume={run_dir}")
+        )
+    with pytest.raises(ValueError, match="has finished its 1 epochs"):
+        checkpoints.prepare_run_dir(compose("env=fetch_reach", "epochs=1", f"resume={run_dir}"))
+    with pytest.raises(FileExistsError, match="already holds a checkpoint"):
+        checkpoints.prepare_run_dir(compose("env=fetch_reach", "epochs=1", f"run_dir={run_dir}"))
     assert not list(run_dir.glob("*.tmp"))
 
 
@@ -353,11 +355,26 @@ def test_resume_refuses_bad_paths_and_configs(tmp_path):
         ),
         (["env=fetch_reach"], {"MUJOCO_GL": "no-such-backend"}, "unset MUJOCO_GL"),
         (["logger=wandb"], None, "pip install wandb"),
-        (["device=cuda"], None, "no CUDA device is available"),
-        (["buffer_device=cuda"], None, "buffer_device=cuda but no CUDA device is available"),
-        (["buffer_device=gpu"], None, "buffer_device='gpu': expected auto, cpu, cuda or cuda:N"),
-        (["epochs=0"], None, "epochs=0: expected an int >= 1"),
-        (["buffer_size=50"], None, "buffer_size=50: smaller than one cycle's 100 frames"),
+        # the config checks below are tested in-process too (test_bad_input.py): here, that
+        # the command line shows them, in the slow tier
+        *(
+            pytest.param(*case, marks=pytest.mark.slow)
+            for case in (
+                (["device=cuda"], None, "no CUDA device is available"),
+                (
+                    ["buffer_device=cuda"],
+                    None,
+                    "buffer_device=cuda but no CUDA device is available",
+                ),
+                (
+                    ["buffer_device=gpu"],
+                    None,
+                    "buffer_device='gpu': expected auto, cpu, cuda or cuda:N",
+                ),
+                (["epochs=0"], None, "epochs=0: expected an int >= 1"),
+                (["buffer_size=50"], None, "buffer_size=50: smaller than one cycle's 100 frames"),
+            )
+        ),
     ],
     ids=[
         "unknown-preset",
@@ -425,6 +442,7 @@ def test_help_shows_groups_and_keys():
         assert text in out.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", ["fetch_pick_and_place", "hand_block", "hand_egg", "hand_pen"])
 def test_smoke_one_short_epoch(tmp_path, preset):
     run_dir = tmp_path / preset

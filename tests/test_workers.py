@@ -202,6 +202,7 @@ def test_batched_episodes_are_whole_distinct_and_reproducible(backend, request):
     assert len(goals[0]) == 4 and goals[1] == goals[0] and not goals[2] & goals[0]
 
 
+@pytest.mark.slow
 def test_the_placement_log_has_one_line_per_epoch_after_a_resume(tmp_path, ray_cluster):
     """A run killed after logging epoch 3 but before its checkpoint resumes from epoch 1's and
     logs epochs 2 and 3 again: the file keeps one line per epoch, the newest."""
@@ -305,6 +306,7 @@ def test_split_cycle_divides_the_cycle_and_the_epoch_among_the_workers():
     assert utils.cycle_episodes(per_worker) == 18 and utils.updates_per_cycle(per_worker) == 90
 
 
+@pytest.mark.slow
 def test_split_cycle_runs_the_one_worker_schedule_on_two_workers(tmp_path):
     """Two workers, split_cycle=true, 2 episodes and 4 updates a cycle: the logged env steps and
     updates are the one-worker run's (3 cycles: 300 steps, 12 updates), the test episodes 2."""
@@ -362,6 +364,7 @@ def csv_files(run_dir: Path) -> set[str]:
     return {str(p.relative_to(run_dir)) for p in (run_dir / "scalars").rglob("*.csv")}
 
 
+@pytest.mark.slow
 def test_ray_backend_runs_the_recipe_and_leaves_the_cluster_as_it_was(tmp_path, ray_cluster):
     """The same logs as the local backend; a local run resumes on Ray; no actor is left."""
     args = ["env=fetch_reach", "epochs=1", "collector.num_workers=2", *TINY]
@@ -430,6 +433,7 @@ def cmdline(pid: int) -> str:
     return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["local", "ray"])
 def test_a_dead_worker_is_named_and_the_run_stops_with_a_checkpoint(tmp_path, backend, request):
     run_dir = tmp_path / "run"
