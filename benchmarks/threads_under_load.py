@@ -7,9 +7,9 @@ Usage::
     python benchmarks/threads_under_load.py --quick --out /tmp/b  # CI smoke size
 
 Each run is ``recipes/ddpg_her_ebp.py env=ENV epochs=1 cycles=N`` in a fresh run_dir, its
-``time/wall`` the epoch's seconds. The arms (``ARMS``): ``threads=auto`` as it is, the same with
-OpenMP told to sleep at once instead of spinning while it waits (``OMP_WAIT_POLICY=PASSIVE``
-before torch loads), and ``threads=1``. The loads: ``idle`` (nothing else of this script's), and
+``time/wall`` the epoch's seconds. The arms (``ARMS``): ``threads=auto`` with OpenMP's own
+spin-then-sleep wait, the same told to sleep at once (``OMP_WAIT_POLICY=PASSIVE``) or to spin
+less, and ``threads=1``. The loads: ``idle`` (nothing else of this script's), and
 ``one_core_busy``: a process spinning a pure-Python loop at the normal priority, as a second run,
 a compiler or a browser tab would. Rounds alternate the arms. Details: docs/benchmarks.md.
 """
@@ -31,12 +31,16 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from algo_speed import last  # noqa: E402
 from machine import machine_info, output_dir  # noqa: E402
 
-# arm: (threads=, OMP_WAIT_POLICY or None to leave it unset: OpenMP's own default, spinning a
-# while before it sleeps); it is in the recipe's environment before the recipe imports torch
+# arm: (threads=, OpenMP's environment), set before the recipe imports torch. libgomp (torch's
+# OpenMP) spins GOMP_SPINCOUNT times before a waiting thread sleeps: 300 000 when nothing is set
+# (the recipe's default before 2026-12-22, "auto"), 0 with OMP_WAIT_POLICY=PASSIVE (its default
+# since, "auto_passive"); the recipe sets PASSIVE only where neither variable is set.
+OPENMP = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")
 ARMS = {
-    "auto": ("auto", None),
-    "auto_passive": ("auto", "PASSIVE"),
-    "one": ("1", None),
+    "auto": ("auto", {"GOMP_SPINCOUNT": "300000"}),
+    "auto_passive": ("auto", {"OMP_WAIT_POLICY": "PASSIVE"}),
+    "auto_spin10k": ("auto", {"GOMP_SPINCOUNT": "10000"}),
+    "one": ("1", {"GOMP_SPINCOUNT": "300000"}),
 }
 LOADS = ("idle", "one_core_busy")
 TARGET_BUSY_VS_ONE = 1.2  # issue 38: threads=auto with a core taken <= 1.2x threads=1
@@ -57,10 +61,8 @@ def load(kind: str):
 
 
 def one_epoch(arm: str, overrides: list[str]) -> float:
-    threads, policy = ARMS[arm]
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    if policy is not None:
-        env["OMP_WAIT_POLICY"] = policy
+    threads, openmp = ARMS[arm]
+    env = {k: v for k, v in os.environ.items() if k not in OPENMP} | openmp
     with tempfile.TemporaryDirectory(prefix=f"threads_{arm}_") as tmp:
         run_dir = Path(tmp) / "run"
         command = [sys.executable, str(ROOT / "recipes" / "ddpg_her_ebp.py"), "epochs=1"]

@@ -24,6 +24,9 @@ import sys
 import time
 from typing import NoReturn
 
+import quiet  # noqa: F401, I001  (first: OpenMP's wait policy is read when torch loads)
+
+# isort: split
 import hydra
 import torch
 import tqdm
