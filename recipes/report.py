@@ -1,7 +1,7 @@
 """Curves and tables of the HER / HER+EBP / HER+PER comparison, from the committed logs alone.
 
     python recipes/report.py [results] [-o results] [--epochs 30 | --epochs ENV=N ...]
-        [--stats [ENV=B1,B2 ...]]
+        [--stats [ENV=B1,B2 ...]] [--set test|eval]
 
 Reads ``results/<env>/<arm>/seed<k>/`` (written by ``recipes/experiments.py``), prints the
 tables and, with ``-o DIR``, writes per env ``DIR/<env>/curves.png`` (test success against env
@@ -9,7 +9,8 @@ steps, mean ± std over seeds) and ``DIR/<env>/report.md``. The tables: final, l
 and best success, success at equal env steps, sample efficiency (the paper's measure), wall
 time per epoch (the paper's Table 2) and the energy–TD-error correlation. Every seed that ran
 is in the means; partial or crashed runs are marked. ``--epochs N`` (or ``ENV=N ...`` per env)
-compares every run over its first N epochs.
+compares every run over its first N epochs. ``--set eval`` scores the common evaluation set
+(``eval/success``, the same seeded resets for every run) instead of each run's test episodes.
 
 Details (how each table is computed): docs/recipe.md (Experiments and report).
 """
@@ -31,25 +32,37 @@ from plot import read_scalar  # noqa: E402
 from report_stats import LABELS  # noqa: E402  (numpy only; rliable is imported on use)
 
 ARMS = ("uniform", "ebp", "per")
-LAST = 5  # epochs averaged in "success, last 5 epochs"
-AT_RESET = "test/success_at_reset"  # the test episodes that start solved
+# --set: the success the tables score (``<set>/success``, ``<set>/success_at_reset``), the
+# evaluations a run's score averages (about 50 episodes either way) and what the set is
+SETS = {
+    "test": (5, "each run's own test episodes (test/success: 10 an epoch from its seed chain)"),
+    "eval": (1, "the common evaluation set (eval/success: the same 50 seeded resets for every "
+             "run, every 5 epochs)"),
+}  # fmt: skip
 
 
-def load_runs(env_dir: Path, epochs: int | None = None) -> dict[str, list[dict]]:
-    """``{arm: [run]}``; a run holds its status, success curve and per-epoch wall times, over
-    its first ``epochs`` epochs (all when ``None``)."""
+def load_runs(
+    env_dir: Path, epochs: int | None = None, evaluation: str = "test"
+) -> dict[str, list[dict]]:
+    """``{arm: [run]}``; a run holds its status, ``<evaluation>/success`` curve and per-epoch
+    wall times, over its first ``epochs`` epochs (all when ``None``). Runs that did not log
+    that set are left out (``left_out_runs`` names them)."""
     runs: dict[str, list[dict]] = {}
     for seed_dir in sorted(env_dir.glob("*/seed*")):
-        if not (seed_dir / "scalars" / "test" / "success.csv").is_file():
+        if not (seed_dir / "scalars" / evaluation / "success.csv").is_file():
             continue
-        steps, success = read_scalar(seed_dir, "test/success")
-        _, wall = read_scalar(seed_dir, "time/wall")
+        steps, success = read_scalar(seed_dir, f"{evaluation}/success")
+        wall_steps, wall = read_scalar(seed_dir, "time/wall")  # one row an epoch
         summary_path = seed_dir / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
         status = summary.get("status", "unknown")
-        if epochs is not None and len(steps) > epochs:  # ran on past the compared epochs
-            status = f"{status} ({len(steps)} epochs, cut to {epochs})"
-            steps, success, wall = steps[:epochs], success[:epochs], wall[:epochs]
+        if epochs is not None and len(wall) > epochs:  # ran on past the compared epochs
+            status = f"{status} ({len(wall)} epochs, cut to {epochs})"
+            wall_steps, wall = wall_steps[:epochs], wall[:epochs]
+            kept = steps <= wall_steps[-1]
+            steps, success = steps[kept], success[kept]
+        if not steps.size:  # no evaluation of this set within the compared epochs
+            continue
         run = {
             "seed": seed_dir.name,
             "algo": _algo(seed_dir),
@@ -58,7 +71,8 @@ def load_runs(env_dir: Path, epochs: int | None = None) -> dict[str, list[dict]]
             "success": success,
             "epoch_s": np.diff(wall, prepend=0.0),
         }
-        for key, metric in (("energy_td_r", "analysis/energy_td_r"), ("at_reset", AT_RESET)):
+        at_reset = f"{evaluation}/success_at_reset"  # the episodes that start solved
+        for key, metric in (("energy_td_r", "analysis/energy_td_r"), ("at_reset", at_reset)):
             try:
                 run[key] = read_scalar(seed_dir, metric)
             except FileNotFoundError:  # logged on request / by runs since 2026-12-15
@@ -67,6 +81,16 @@ def load_runs(env_dir: Path, epochs: int | None = None) -> dict[str, list[dict]]
             run[key] = (run[key][0][at], run[key][1][at])
         runs.setdefault(seed_dir.parent.name, []).append(run)
     return runs
+
+
+def left_out_runs(env_dir: Path, evaluation: str) -> list[str]:
+    """``arm/seedK`` of the runs with logs but none of ``evaluation``'s."""
+    return [
+        f"{seed_dir.parent.name}/{seed_dir.name}"
+        for seed_dir in sorted(env_dir.glob("*/seed*"))
+        if (seed_dir / "scalars").is_dir()
+        and not (seed_dir / "scalars" / evaluation / "success.csv").is_file()
+    ]
 
 
 def _algo(seed_dir: Path) -> str:
@@ -109,12 +133,15 @@ def report_env(
     out_dir: Path | None,
     epochs: int | None = None,
     budgets: list[float] | None = None,
+    evaluation: str = "test",
 ) -> str:
-    """The env's table (and, with ``budgets``, the rliable statistics of ``report_stats``);
-    with ``out_dir``, also ``out_dir/<env>/`` ``report.md``, ``curves.png`` (and ``stats.png``)."""
-    runs = load_runs(env_dir, epochs)
+    """The env's table (and, with ``budgets``, the rliable statistics of ``report_stats``),
+    scored on the ``evaluation`` set (``SETS``); with ``out_dir``, also ``out_dir/<env>/``
+    ``report.md``, ``curves.png`` (and ``stats.png``)."""
+    runs = load_runs(env_dir, epochs, evaluation)
     if not runs:
         return ""
+    last, what = SETS[evaluation]
     arms = [arm for arm in ARMS if arm in runs] + sorted(set(runs) - set(ARMS))
     common = min(run["steps"][-1] for arm in arms for run in runs[arm])  # equal env steps
     curves = {arm: mean_curve(runs[arm], min(r["steps"][-1] for r in runs[arm])) for arm in arms}
@@ -134,31 +161,37 @@ def report_env(
     lines = [
         f"### {env_dir.name}" + ("" if algos == ["ddpg"] else f" (algo={algos[0]})"),
         "",
+        f"Scored on {what}." + _left_out(env_dir, evaluation),
+        "",
         f"Equal env steps = {common:.0f}. Sample efficiency = env steps for HER to reach its "
         f"final success ({base_final:.3f}) / env steps for the arm to reach it"
         + (" (undefined while that is 0)." if not base_final > 0 else "."),
         "",
-        f"| arm | seeds (status) | final success | success, last {LAST} epochs | "
-        f"starting solved, last {LAST} | best success | success @ equal steps | "
+        f"| arm | seeds (status) | final success | success, last {last} evaluations | "
+        f"starting solved, last {last} | best success | success @ equal steps | "
         "sample efficiency vs HER | s / epoch | epoch time vs HER | energy-TD r |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for arm in arms:
-        cells = arm_cells(runs[arm], curves[arm], common, base_final, base_steps, base_epoch)
+        cells = arm_cells(
+            runs[arm], curves[arm], common, (base_final, base_steps, base_epoch), last
+        )
         lines.append("| " + " | ".join([LABELS.get(arm, arm), *cells]) + " |")
     text = "\n".join(lines) + "\n"
     if budgets is not None:
-        text += stats_section(runs, budgets, env_dir.name, out_dir)
+        text += stats_section(runs, budgets, env_dir.name, out_dir, last)
     if out_dir is not None:
         (out_dir / env_dir.name / "report.md").write_text(text)
     return text
 
 
-def arm_cells(runs, curve, common, base_final, base_steps, base_epoch) -> list[str]:
-    """The table's cells of one arm (its ``runs`` and mean ``curve``), after its label."""
+def arm_cells(runs, curve, common, base, last_n: int) -> list[str]:
+    """The table's cells of one arm (its ``runs`` and mean ``curve``), after its label;
+    ``base``: HER's final success, its steps to reach it and its s/epoch."""
     grid, mean, std = curve
+    base_final, base_steps, base_epoch = base
     best = np.mean([run["success"].max() for run in runs])
-    last = [run["success"][-LAST:].mean() for run in runs]
+    last = [run["success"][-last_n:].mean() for run in runs]
     at_common = [np.interp(common, run["steps"], run["success"]) for run in runs]
     reach = steps_to_reach(grid, mean, base_final)
     if not base_final > 0:
@@ -172,7 +205,7 @@ def arm_cells(runs, curve, common, base_final, base_steps, base_epoch) -> list[s
     r_values = [run["energy_td_r"][1] for run in runs if "energy_td_r" in run]
     r_values = [values for values in r_values if values.size]  # none within the epochs
     r = f"{np.mean([v[len(v) // 2] for v in r_values]):.2f}" if r_values else "–"
-    solved = [run["at_reset"][1][-LAST:] for run in runs if "at_reset" in run]
+    solved = [run["at_reset"][1][-last_n:] for run in runs if "at_reset" in run]
     solved = [values.mean() for values in solved if values.size]
     solved = f"{np.mean(solved):.3f} ({len(solved)} runs)" if solved else "–"
     return [
@@ -189,14 +222,19 @@ def arm_cells(runs, curve, common, base_final, base_steps, base_epoch) -> list[s
     ]
 
 
-def stats_section(runs, budgets: list[float], env: str, out_dir: Path) -> str:
+def _left_out(env_dir: Path, evaluation: str) -> str:
+    missing = left_out_runs(env_dir, evaluation)
+    return f" Left out, with no {evaluation}/ logs: {', '.join(missing)}." if missing else ""
+
+
+def stats_section(runs, budgets: list[float], env: str, out_dir: Path | None, last: int) -> str:
     """The rliable statistics at ``budgets`` env steps (``report_stats``), and its plot."""
     import report_stats
 
     kept, left_out = report_stats.runs_reaching(runs, max(budgets)) if budgets else (runs, [])
     n_runs = sum(len(arm_runs) for arm_runs in kept.values())
     print(f"{env}: bootstrapping {len(kept)} arms, {n_runs} runs ...", file=sys.stderr, flush=True)
-    stats = report_stats.arm_stats(kept, budgets)
+    stats = report_stats.arm_stats(kept, budgets, last=last)
     text = "\n" + report_stats.stats_markdown(stats, env)
     if left_out:
         text += f"\nLeft out of these statistics, short of {max(budgets):.0f} env steps: "
@@ -233,6 +271,14 @@ def main() -> None:
         help="rliable IQM/CI, P(improvement) and steps-to-level (pip install -e '.[report]') at "
         "env-step budgets per env, e.g. fetch_push=100000,150000; none given: the last common",
     )
+    parser.add_argument(
+        "--set",
+        dest="evaluation",
+        choices=sorted(SETS),
+        default="test",
+        help="score the runs' own test episodes (test/success, the default) or the common "
+        "evaluation set (eval/success: the same seeded resets for every run)",
+    )
     args = parser.parse_args()
     out = args.out
     env_dirs = sorted(p for p in args.results.iterdir() if p.is_dir())
@@ -245,7 +291,7 @@ def main() -> None:
         budgets[env] = [float(v) for v in values.split(",")]
     for env_dir in env_dirs:
         stats = budgets.get(env_dir.name, []) if args.stats is not None else None
-        print(report_env(env_dir, out, epochs.get(env_dir.name), stats))
+        print(report_env(env_dir, out, epochs.get(env_dir.name), stats, args.evaluation))
     if out is None:
         print(
             "(printed only: -o DIR writes report.md and the plots under DIR/<env>/)",

@@ -22,14 +22,14 @@ REPS = 2000  # bootstrap resamples
 LABELS = {"uniform": "HER", "ebp": "HER+EBP", "per": "HER+PER", "bare": "bare PyTorch DDPG+HER"}
 
 
-def score_matrix(runs: list[dict], grid: np.ndarray) -> np.ndarray:
-    """``[runs, 1, len(grid)]``: each run's mean success over its last ``LAST`` evaluations at
+def score_matrix(runs: list[dict], grid: np.ndarray, last: int = LAST) -> np.ndarray:
+    """``[runs, 1, len(grid)]``: each run's mean success over its last ``last`` evaluations at
     or before each budget of ``grid`` (rliable's layout: runs × tasks × budgets)."""
     scores = np.empty((len(runs), 1, len(grid)))
     for i, run in enumerate(runs):
         for j, budget in enumerate(grid):
             upto = run["success"][run["steps"] <= budget]
-            scores[i, 0, j] = upto[-LAST:].mean() if upto.size else 0.0
+            scores[i, 0, j] = upto[-last:].mean() if upto.size else 0.0
     return scores
 
 
@@ -81,7 +81,11 @@ def _first_reach(curve: np.ndarray, grid: np.ndarray, level: float) -> float:
 
 
 def arm_stats(
-    runs: dict[str, list[dict]], budgets: list[float], seed: int = 0, reps: int = REPS
+    runs: dict[str, list[dict]],
+    budgets: list[float],
+    seed: int = 0,
+    reps: int = REPS,
+    last: int = LAST,
 ) -> dict:
     """``{arm: {"iqm": {budget: (point, low, high)}, "reach": {level: (point, low, high)},
     "p_improve": {budget: (point, low, high)}}}`` (P(arm > HER) for every arm but HER)."""
@@ -91,7 +95,7 @@ def arm_stats(
     grid = np.unique(np.concatenate([run["steps"] for r in runs.values() for run in r]))
     grid = grid[grid <= common]
     budgets = [b for b in budgets if b <= common] or [common]
-    curves = {arm: score_matrix(arm_runs, grid) for arm, arm_runs in runs.items()}
+    curves = {arm: score_matrix(arm_runs, grid, last) for arm, arm_runs in runs.items()}
     at = {arm: curves[arm][:, :, np.searchsorted(grid, budgets)] for arm in runs}
 
     np.random.seed(seed)  # rliable's bootstrap draws from numpy's global generator
@@ -119,6 +123,7 @@ def arm_stats(
                 p_lo, p_hi = np.ravel(p_ci[key])
                 out[arm]["p_improve"][budget] = (float(np.ravel(p_point[key])[0]), p_lo, p_hi)
     out["_grid"], out["_curves"], out["_budgets"], out["_reps"] = grid, curves, budgets, reps
+    out["_last"] = last
     return out
 
 
@@ -140,7 +145,7 @@ def stats_markdown(stats: dict, env: str) -> str:
     arms = [a for a in stats if not a.startswith("_")]  # "_grid", ... are not arms
     lines = [
         f"#### {env}: IQM over runs with 95 % stratified-bootstrap CIs (rliable, {stats['_reps']} "
-        f"resamples); a run's score at B = its mean test success over its last {LAST} "
+        f"resamples); a run's score at B = its mean success over its last {stats['_last']} "
         "evaluations up to B",
         "",
         "| arm | "

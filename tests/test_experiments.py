@@ -221,3 +221,39 @@ def test_report_names_the_learner_and_refuses_to_mix_learners(tmp_path):
     (results / "push" / "ebp" / "seed1" / "config.yaml").write_text("seed: 1\n")  # no algo: ddpg
     out = report()
     assert out.returncode != 0 and "its runs mix learners (ddpg, sac)" in out.stderr
+
+
+def test_report_scores_the_common_evaluation_set_on_request_and_names_runs_without_it(tmp_path):
+    """``--set eval``: the runs' ``eval/success`` (every 5th epoch here: epochs 5 and 10), a score
+    = the last evaluation (50 episodes), the set named above the table; a run that never logged
+    the set is left out by name. The default still scores ``test/success``."""
+    results = tmp_path / "results"
+    fake_run(results, "uniform", 1, [0.1] * 10)
+    fake_run(results, "ebp", 1, [0.3] * 10)
+    fake_run(results, "per", 1, [0.9] * 10)  # an older run: no common set
+    for arm, values in (("uniform", (0.06, 0.1)), ("ebp", (0.2, 0.7))):
+        for name, rows in (("success", values), ("success_at_reset", (0.06, 0.06))):
+            path = results / "push" / arm / "seed1" / "scalars" / "eval" / f"{name}.csv"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(f"5000,{rows[0]}\n10000,{rows[1]}\n")
+
+    def report(*args):
+        command = [sys.executable, "recipes/report.py", str(results), *args]
+        out = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        return out.stdout
+
+    text = report("--set", "eval")
+    assert "Scored on the common evaluation set (eval/success" in text
+    assert "Left out, with no eval/ logs: per/seed1." in text
+    rows = {line.split(" | ")[0]: line.split(" | ") for line in text.splitlines()}
+    assert "| HER+PER" not in rows
+    assert rows["| HER+EBP"][2] == "0.700 ± 0.000 @ 10000"  # final: the last evaluation
+    assert rows["| HER+EBP"][3] == "0.700 ± 0.000"  # the last 1 evaluation
+    assert rows["| HER+EBP"][4] == "0.060 (1 runs)"
+    assert rows["| HER"][5] == "0.100"  # best of 0.06 and 0.1
+    assert "last 1 evaluations" in text
+    default = report()
+    assert "Scored on each run's own test episodes" in default and "HER+PER" in default
+    rows = {line.split(" | ")[0]: line.split(" | ") for line in default.splitlines()}
+    assert rows["| HER+EBP"][3] == "0.300 ± 0.000"  # last 5 epochs of test/success
