@@ -96,7 +96,7 @@ def test_fetch_reach_learns_with_ebp(tmp_path, algo):
     assert scalar(run_dir, "buffer/transitions")[-1] == (4000, 4000.0)
     logged = {path.stem for path in (run_dir / "scalars" / "train").glob("*.csv")}
     own = {"sac": {"alpha", "entropy"}}.get(algo, {"action_l2", "q_mean"})
-    assert logged == {"success", "loss_actor", "loss_critic"} | own
+    assert logged == {"success", "loss_actor", "loss_critic", "object_moved"} | own
     plot = subprocess.run(
         [sys.executable, str(PLOT), str(run_dir), "-o", str(tmp_path / "c.png")],
         capture_output=True,
