@@ -10,6 +10,9 @@ set -u
 REPO=${REPO:-/work/main}  # the project's work tree (laid anew each session, at the same path)
 RUNS=${RUNS:-$HOME/runs/parity}
 EPOCHS=${EPOCHS:-60}
+VENV=${VENV:-$HOME/venv}  # the project's venv (pip install -c constraints.txt -e '.[dev]')
+# shellcheck disable=SC1091
+[ -f "$VENV/bin/activate" ] && source "$VENV/bin/activate"
 mkdir -p "$RUNS"
 
 if [ "${1:-}" = export ]; then  # logs and summaries only: never checkpoints
