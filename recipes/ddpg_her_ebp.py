@@ -154,7 +154,7 @@ def train_cycle(
 
 def evaluate(cfg, evaluator, test_batches, rb, learner, reward_fn, progress) -> dict[str, float]:
     """The deterministic test episodes that close the epoch, and the epoch's logged scalars
-    (the common evaluation set: :func:`evaluate_common_set`)."""
+    (``main`` adds the common evaluation set's, :func:`evaluate_common_set`)."""
     test = collect(  # [test episodes of all workers * T]
         evaluator,
         test_batches,
