@@ -22,6 +22,9 @@ import pytest  # noqa: E402
 import torch
 from tensordict import TensorDict
 
+if os.environ.get("PYTEST_XDIST_WORKER"):  # pytest -n 2: one core per worker (docs/testing.md)
+    torch.set_num_threads(1)
+
 
 def goal_frames(episodes: list[list[int]], *, first_id: int = 0, energy=None) -> TensorDict:
     """Flat frames of ``len(episodes)`` envs stepping in lockstep, time-major (interleaved).

@@ -90,7 +90,11 @@ WORKERS = {
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "output, workers",
-    [("| tee", "two"), ("| tee", "ray"), ("> file", "one")],
+    [
+        ("| tee", "two"),
+        pytest.param("| tee", "ray", marks=pytest.mark.xdist_group("ray")),  # as test_workers
+        ("> file", "one"),
+    ],
     ids=["tee-local-workers", "tee-ray", "file"],
 )
 def test_ctrl_c_checkpoints_and_exits_whatever_stdout_is(tmp_path, output, workers):

@@ -35,7 +35,8 @@ import ray_cluster as recipe_ray  # noqa: E402  (recipes/ray_cluster.py)
 pytest.importorskip("ray", reason="the [ray] extra is not installed")
 from ray.cluster_utils import Cluster  # noqa: E402
 
-pytestmark = pytest.mark.slow  # every test here starts a multi-node Ray cluster
+# Every test here starts a multi-node Ray cluster; on the Ray tests' xdist worker (test_workers).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray")]
 
 LOOPBACK = "127.0.0.1"
 

@@ -37,6 +37,9 @@ import utils  # noqa: E402
 import workers  # noqa: E402
 
 ray = pytest.importorskip("ray", reason="the [ray] extra is not installed")
+# One Ray instance for the module, and `pgrep ray::Collector` must see only this module's
+# actors: under `pytest -n 2 --dist loadgroup` every Ray test runs on one worker (docs/testing.md).
+pytestmark = pytest.mark.xdist_group("ray")
 T = 50  # FetchReach horizon
 
 
