@@ -67,12 +67,13 @@ QUICK = dict(
 # --------------------------------------------------------------------------------------------
 
 
-def recipe_config(sampler: str, sched: dict, seed: int):
+def recipe_config(sampler: str, sched: dict, seed: int, extra: tuple[str, ...] = ()):
     """The recipe's Hydra config (recipes/config) with the benchmark's schedule as overrides.
 
     ``sched`` counts episodes per cycle, test episodes and updates in all; with ``workers`` > 1
     the recipe splits them over its workers (``collector.split_cycle=true``): the one-worker
-    schedule, collected by parallel processes. ``compile``, ``algo``: the recipe's keys.
+    schedule, collected by parallel processes. ``compile``, ``algo``: the recipe's keys;
+    ``extra``: more overrides.
     """
     overrides = [
         f"env={sched['env']}",
@@ -91,6 +92,7 @@ def recipe_config(sampler: str, sched: dict, seed: int):
         f"batch_size={sched['batch_size']}",
         f"buffer_size={sched['buffer_size']}",
         f"eval_episodes={sched['eval_episodes']}",
+        *extra,
     ]
     cfg = recipe.compose_config(*overrides)
     workers.check_collector_config(cfg)  # the split must be whole episodes per worker
@@ -100,9 +102,9 @@ def recipe_config(sampler: str, sched: dict, seed: int):
 class RecipeArm:
     """The recipe's learner for one sampler; ``cycle()`` runs and times one recipe cycle."""
 
-    def __init__(self, sampler: str, sched: dict, seed: int):
+    def __init__(self, sampler: str, sched: dict, seed: int, extra: tuple[str, ...] = ()):
         self.name = sampler
-        self.cfg = cfg = recipe_config(sampler, sched, seed)
+        self.cfg = cfg = recipe_config(sampler, sched, seed, extra)
         self.device = torch.device("cpu")
         recipe.seed_everything(cfg.seed)
         reward_fn = recipe.make_reward_fn(cfg.env)

@@ -38,6 +38,7 @@ RESUMABLE_KEYS = (
     "eval",
     "collector.backend",
     "collector.num_workers",
+    "collector.tensor_policy",  # the same actions and draws either way (tensor_policy.py)
     "ray",
 )
 

@@ -65,6 +65,7 @@ from omegaconf import DictConfig, OmegaConf
 from ray_cluster import connect_ray, log_placement
 from run_logs import make_logger, rewind_logs
 from safe_output import protect_output
+from tensor_policy import collection_policy
 from workers import (
     WorkerFailure,
     check_collector_config,
@@ -173,7 +174,8 @@ def evaluate_common_set(cfg, env, actor, reward_fn, progress, device) -> dict[st
     if not (cfg.eval.fixed_seeds and is_eval_epoch(progress.epoch + 1, cfg.eval.every)):
         return {}
     seeds = fixed_eval_seeds(cfg.eval.fixed_seeds)
-    success, at_reset = evaluate_fixed_set(env, actor, seeds, cfg.env.horizon, reward_fn, device)
+    policy = collection_policy(cfg, actor)  # the same actions either way, the tensor path faster
+    success, at_reset = evaluate_fixed_set(env, policy, seeds, cfg.env.horizon, reward_fn, device)
     return {"eval/success": success, "eval/success_at_reset": at_reset}
 
 

@@ -26,14 +26,18 @@ from torchrl.modules import MLP, SafeProbabilisticModule, TanhModule, TanhNormal
 from torchrl.modules.distributions.utils import safetanh_noeps
 
 
-def _children(network: TensorDictSequential, kinds: tuple, role: str) -> list:
+def layout_children(
+    network: TensorDictSequential, kinds: tuple, role: str, owner: str = "tensor_networks"
+) -> list:
+    """The modules of ``network``, checked to be of ``kinds`` in that order (else a TypeError
+    naming ``role``, the layout found and the file, ``owner``, to update with ``agent.py``)."""
     children = list(network.module) if isinstance(network, TensorDictSequential) else []
     layout = [type(child).__name__ for child in children]
     if len(children) != len(kinds) or not all(map(isinstance, children, kinds)):
         raise TypeError(
-            f"tensor_networks: the {role} is not agent.py's layout "
+            f"{owner}: the {role} is not agent.py's layout "
             f"({', '.join(k.__name__ for k in kinds)}); got [{', '.join(layout)}]. Update "
-            "tensor_networks.py with agent.py."
+            f"{owner}.py with agent.py."
         )
     return children
 
@@ -42,7 +46,7 @@ class TensorActor:
     """``π(o, g) = low + (high − low)·(tanh(MLP(ô, ĝ)) + 1)/2``: TanhModule's steps."""
 
     def __init__(self, actor: TensorDictSequential):
-        obs, goal, mlp, tanh = _children(
+        obs, goal, mlp, tanh = layout_children(
             actor, (TensorDictModule, TensorDictModule, TensorDictModule, TanhModule), "actor"
         )
         if not isinstance(mlp.module, MLP) or tanh.clamp or len(tanh.out_keys) != 1:
@@ -65,7 +69,7 @@ class TensorCritic:
     """``Q(o, g, a) = MLP(ô, ĝ, a / max_u)``: ``[B, 1]``."""
 
     def __init__(self, critic: TensorDictSequential):
-        obs, goal, rescale, value = _children(
+        obs, goal, rescale, value = layout_children(
             critic,
             (TensorDictModule, TensorDictModule, TensorDictModule, ValueOperator),
             "critic",
@@ -92,17 +96,31 @@ def tanh_normal_rsample_and_log_prob(loc, scale, bounds=None):
     ``mid``, ``half`` computed as it computes them), else None.
     ``tests/test_tensor_networks.py`` checks the draw, the log-prob and their gradients against
     ``TanhNormal``'s own, bit for bit."""
-    eps = torch.empty(loc.shape, dtype=loc.dtype, device=loc.device).normal_()  # Normal.rsample
-    u = loc + eps * scale
-    action = safetanh_noeps(u)  # SafeTanhTransform
+    u = normal_rsample(loc, scale)
+    action = tanh_squash(u, bounds)
     log_normal = -((u - loc) ** 2) / (2 * scale**2) - scale.log() - math.log(math.sqrt(2 * math.pi))
     log_det = 2.0 * (math.log(2.0) - u - softplus(-2.0 * u))  # TanhTransform's
-    if bounds is not None:  # AffineTransform(loc=(high + low) / 2, scale=(high - low) / 2)
+    if bounds is not None:
         low, high = bounds
-        half = (high - low) / 2
-        action = (high + low) / 2 + half * action
-        log_det = log_det + torch.abs(half).log().expand(u.shape)
+        log_det = log_det + torch.abs((high - low) / 2).log().expand(u.shape)
     return action, log_normal.sum(-1) - log_det.sum(-1)
+
+
+def normal_rsample(loc, scale):
+    """``μ + σ·ε``, ``ε ~ N(0, 1)``: ``Normal(μ, σ).rsample()``, draw for draw."""
+    return loc + torch.empty(loc.shape, dtype=loc.dtype, device=loc.device).normal_() * scale
+
+
+def tanh_squash(u, bounds=None):
+    """``mid + half·tanh(u)``: the transforms of a ``TanhNormal`` (``SafeTanhTransform``, then
+    ``AffineTransform(loc=(high + low) / 2, scale=(high - low) / 2)`` where ``bounds`` are not
+    ``[-1, 1]``, else None). Of a draw ``u``: its sample; of ``loc``: its
+    ``deterministic_sample``."""
+    action = safetanh_noeps(u)
+    if bounds is None:
+        return action
+    low, high = bounds
+    return (high + low) / 2 + (high - low) / 2 * action
 
 
 class TensorGaussianActor:
@@ -113,8 +131,12 @@ class TensorGaussianActor:
     read once, here: no host sync a call."""
 
     def __init__(self, actor: TensorDictSequential):
-        net, prob = _children(actor, (TensorDictSequential, SafeProbabilisticModule), "SAC actor")
-        obs, goal, mlp, extract = _children(net, (TensorDictModule,) * 4, "SAC actor's network")
+        net, prob = layout_children(
+            actor, (TensorDictSequential, SafeProbabilisticModule), "SAC actor"
+        )
+        obs, goal, mlp, extract = layout_children(
+            net, (TensorDictModule,) * 4, "SAC actor's network"
+        )
         if not isinstance(mlp.module, MLP) or not isinstance(extract.module, NormalParamExtractor):
             raise TypeError(
                 "tensor_networks: the SAC actor's MLP or its extractor is not agent_sac.py's."
@@ -145,9 +167,26 @@ class TensorGaussianActor:
         self._affine = bool((high != 1.0).any() or (low != -1.0).any())  # TanhNormal's test, once
 
     def __call__(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc, scale = self._extract(self._mlp(self._obs(obs), self._goal(goal)))
-        bounds = _bounds(self._kwargs, loc.device) if self._affine else None  # as TanhNormal
-        return tanh_normal_rsample_and_log_prob(loc, scale, bounds)
+        loc, scale = self._loc_scale(obs, goal)
+        return tanh_normal_rsample_and_log_prob(loc, scale, self._bounds(loc))
+
+    def sample(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """The actor's ``ExplorationType.RANDOM`` action (its ``TanhNormal``'s ``rsample``): the
+        action of :meth:`__call__` without its log-prob, from the same draw."""
+        loc, scale = self._loc_scale(obs, goal)
+        return tanh_squash(normal_rsample(loc, scale), self._bounds(loc))
+
+    def deterministic(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """The actor's ``ExplorationType.DETERMINISTIC`` action (``deterministic_sample``):
+        ``mid + half·tanh(μ)``."""
+        loc, _ = self._loc_scale(obs, goal)
+        return tanh_squash(loc, self._bounds(loc))
+
+    def _loc_scale(self, obs, goal) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._extract(self._mlp(self._obs(obs), self._goal(goal)))
+
+    def _bounds(self, loc: torch.Tensor):
+        return _bounds(self._kwargs, loc.device) if self._affine else None  # as TanhNormal
 
 
 def _bounds(kwargs: dict, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:

@@ -18,6 +18,7 @@ from collections.abc import Iterator
 import torch
 from omegaconf import DictConfig, OmegaConf
 from ray_cluster import PlacedRayCollector
+from tensor_policy import collection_policy
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector, MultiSyncCollector
@@ -49,7 +50,12 @@ def check_collector_config(cfg: DictConfig) -> None:
         raise ValueError(f"collector.num_workers={collector.num_workers!r}: expected an int >= 1.")
     if collector.backend not in BACKENDS:
         raise ValueError(f"collector.backend={collector.backend!r}: expected one of {BACKENDS}.")
-    for key in ("ray.spread", "collector.batch_episodes", "collector.split_cycle"):
+    for key in (
+        "ray.spread",
+        "collector.batch_episodes",
+        "collector.split_cycle",
+        "collector.tensor_policy",
+    ):
         if not isinstance(OmegaConf.select(cfg, key), bool):
             raise ValueError(f"{key}={OmegaConf.select(cfg, key)!r}: expected true or false.")
     for key in ("episodes_per_cycle", "eval_episodes"):
@@ -128,7 +134,10 @@ def make_collectors(
     cfg: DictConfig, exploration_policy: TensorDictModule, actor: TensorDictModule, device
 ) -> tuple[AnyCollector, AnyCollector]:
     """The training collector (``episodes_per_cycle`` episodes a worker with exploration) and
-    the evaluator (``eval_episodes`` deterministic ones) of :func:`make_collector`."""
+    the evaluator (``eval_episodes`` deterministic ones) of :func:`make_collector`; with
+    ``collector.tensor_policy`` their policies step as functions of tensors
+    (:func:`tensor_policy.collection_policy`: the same actions, draws and frames)."""
+    exploration_policy, actor = (collection_policy(cfg, p) for p in (exploration_policy, actor))
     roles = ((exploration_policy, "episodes_per_cycle", False), (actor, "eval_episodes", True))
     return tuple(
         make_collector(

@@ -274,3 +274,51 @@ def test_update_paths_quick_writes_its_schema(tmp_path):
     (medians,) = report["ms_per_update"].values()
     assert set(medians) == {"bound", "compiled", "bf16", "swapping", "bare"}
     assert min(medians.values()) > 0 and report["compile_s"] > 0
+
+
+@pytest.mark.slow
+def test_campaign_overhead_quick_runs_two_processes_and_writes_its_schema(tmp_path):
+    run_quick(SCRIPT.parent / "campaign_overhead.py", tmp_path, timeout=600)
+    report = json.loads((tmp_path / "campaign_overhead_fetch_reach.json").read_text())
+    assert report["machine"]["cpu_model"] and report["schedule"]["threads"] == 1
+    assert report["procs"] == 2 and len(report["processes"]) == 2
+    for process in report["processes"]:
+        assert set(process) == {"ddpg_ebp", "sac_ebp", "ddpg_ebp_sequential", "bare"}
+        for record in process.values():
+            phases = record["seconds_per_epoch"]
+            assert {"collect", "sample", "update", "test", "checkpoint"} <= set(phases)
+            assert record["total"] == pytest.approx(sum(phases.values()))
+    by_name = {target["name"]: target for target in report["targets"]}
+    first = report["processes"][0]
+    assert by_name["recipe_run_epoch_vs_bare"]["per_process"][0] == pytest.approx(
+        first["ddpg_ebp"]["total"] / first["bare"]["total"]
+    )
+    gains = {row["name"] for row in report["gains"]}
+    assert "tensor_policy_collect_vs_sequential" in gains
+    assert not list(tmp_path.glob("campaign_process*.json"))  # the children's files merged
+
+
+def test_campaign_ratios_are_per_process_then_their_median():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import campaign_overhead
+
+    def record(total, collect):
+        return {"total": total, "seconds_per_epoch": {"collect": collect}}
+
+    processes = [
+        {"ddpg_ebp": record(3.0, 1.2), "bare": record(2.5, 1.0), "sac_ebp": record(4.2, 2.0)},
+        {"ddpg_ebp": record(3.3, 1.5), "bare": record(3.0, 1.0), "sac_ebp": record(4.0, 2.0)},
+        {"ddpg_ebp": record(2.0, 0.9), "bare": record(2.0, 0.6), "sac_ebp": record(3.5, 2.0)},
+    ]
+    rows = {row["name"]: row for row in campaign_overhead.ratios(processes)}
+    epoch = rows["recipe_run_epoch_vs_bare"]
+    assert epoch["per_process"] == pytest.approx([1.2, 1.1, 1.0])
+    assert epoch["median"] == pytest.approx(1.1) and epoch["status"] == "MISS"  # > 1.05
+    collect = rows["recipe_collect_vs_bare"]
+    assert collect["per_process"] == pytest.approx([1.2, 1.5, 1.5]) and collect["status"] == "MISS"
+    sac = rows["sac_run_epoch_vs_ddpg"]
+    assert sac["median"] == pytest.approx(1.4) and sac["status"] == "PASS"  # 4.2/3, 4/3.3, 1.75
+    assert (
+        campaign_overhead.ratios([{"ddpg_ebp": record(1, 1), "bare": record(1, 1)}])[-1]["name"]
+        == "recipe_collect_vs_bare"
+    )  # no SAC arm: no SAC ratio

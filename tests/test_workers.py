@@ -339,6 +339,7 @@ def test_split_cycle_runs_the_one_worker_schedule_on_two_workers(tmp_path):
         ("ray.spread=yes", "ray.spread='yes': expected true or false"),
         ("collector.batch_episodes=2", "collector.batch_episodes=2: expected true or false"),
         ("collector.split_cycle=1", "collector.split_cycle=1: expected true or false"),
+        ("collector.tensor_policy=on", "collector.tensor_policy='on': expected true or false"),
         (
             ["collector.split_cycle=true", "collector.num_workers=2", "episodes_per_cycle=3"],
             "episodes_per_cycle=3 with collector.split_cycle=true and collector.num_workers=2",

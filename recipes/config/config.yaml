@@ -45,6 +45,8 @@ collector:
   split_cycle: false      # true: episodes_per_cycle, eval_episodes and batches are the cycle's (the
                           # epoch's) totals, split over the workers: the one-worker schedule on
                           # num_workers processes; false: per worker, as the authors' MPI workers
+  tensor_policy: true     # true: the policies step as functions of tensors (tensor_policy.py), the
+                          # same actions, draws and frames; false: their TensorDictSequentials
 
 ray:                      # collector.backend=ray only; the learner and buffer stay in this process
   address: null           # null: start a local Ray instance; auto: join `ray start --head` of this
