@@ -44,6 +44,25 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def _cpu_id() -> dict:
+    """``/proc/cpuinfo``'s family and model (AMD's family 23 model 1 is Zen 1, family 25 model
+    1 Zen 3) and which of the vector units that matter here the CPU has."""
+    fields = {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() in ("cpu family", "model", "flags"):
+                    fields.setdefault(key.strip(), value.strip())
+    except OSError:
+        return {}
+    flags = set(fields.get("flags", "").split())
+    return {
+        "cpu_family_model": f"family {fields.get('cpu family')} model {fields.get('model')}",
+        "cpu_vector_units": [u for u in ("avx2", "avx512f", "amx_tile") if u in flags],
+    }
+
+
 def _git_commit() -> str | None:
     try:
         out = subprocess.run(
@@ -66,6 +85,7 @@ def machine_info() -> dict:
         "versions": {package: _version(package) for package in PACKAGES},
         "git_commit": _git_commit(),
         "cpu_model": _cpu_model(),
+        **_cpu_id(),
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "load_avg": list(os.getloadavg()),

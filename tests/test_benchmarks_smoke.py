@@ -4,6 +4,7 @@ Speed is not asserted: this only guards the harness (a CI smoke test).
 """
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -281,6 +282,7 @@ def test_campaign_overhead_quick_runs_two_processes_and_writes_its_schema(tmp_pa
     run_quick(SCRIPT.parent / "campaign_overhead.py", tmp_path, timeout=600)
     report = json.loads((tmp_path / "campaign_overhead_fetch_reach.json").read_text())
     assert report["machine"]["cpu_model"] and report["schedule"]["threads"] == 1
+    assert re.fullmatch(r"family \d+ model \d+", report["machine"]["cpu_family_model"])
     assert report["procs"] == 2 and len(report["processes"]) == 2
     for process in report["processes"]:
         assert set(process) == {"ddpg_ebp", "sac_ebp", "ddpg_ebp_sequential", "bare"}
