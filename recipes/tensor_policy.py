@@ -3,8 +3,9 @@ its Gaussian noise, its ε-random actions) and the test actors, called by the co
 module that reads ``observation``, ``desired_goal`` and writes ``action``, computed as functions
 of tensors over the same modules (:mod:`tensor_networks`), draw for draw.
 
-The ``TensorDictSequential`` of a policy costs about 1 ms a step here against 0.2 ms for its MLP
-(its ``TensorDictModule`` dispatches and sub-tensordicts; ``docs/benchmarks.md``, Collection).
+In a profile of the collection, a policy's ``TensorDictSequential`` took six times as long as its
+MLP (its ``TensorDictModule`` dispatches and sub-tensordicts; ``docs/benchmarks.md``, Campaign
+mode).
 :class:`TensorPolicy` holds the policy as its one submodule, so the collectors' weight sync, the
 Ray weight checks and every other user see the same parameters and buffers; the stored frames,
 the checkpoints and the random streams are the ``TensorDictSequential``'s
@@ -18,17 +19,19 @@ from omegaconf import DictConfig
 from tensor_networks import TensorActor, TensorGaussianActor, layout_children
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import expand_as_right
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import AdditiveGaussianModule, EGreedyModule, ProbabilisticActor
-from torchrl.modules.tensordict_module.exploration import expand_as_right
 
 
 class TensorPolicy(TensorDictModuleBase):
     """``policy`` (an actor of ``agent.py``/``agent_sac.py``, or ``agent.make_exploration`` of
     one) as ``observation, desired_goal -> action``, honouring ``exploration_type()`` as its
-    modules do: ``RANDOM`` (or none set) explores, ``DETERMINISTIC`` acts deterministically.
-    A policy of another layout is refused by name (update this file with ``agent.py``)."""
+    modules do: ``RANDOM`` (or none set) explores, ``DETERMINISTIC`` acts deterministically
+    (a DDPG/TD3 actor is deterministic under any other type too; SAC's ``MEAN``, ``MODE`` are
+    refused). A policy of another layout is refused by name (update this file with
+    ``agent.py``)."""
 
     def __init__(self, policy: TensorDictSequential):
         super().__init__()
@@ -37,12 +40,20 @@ class TensorPolicy(TensorDictModuleBase):
         # plain attributes (not submodules): views of ``policy``'s modules, pickled with it
         self.__dict__["_actor"] = _tensor_actor(actor)
         self.__dict__["_exploration"] = exploration
+        self._gaussian = isinstance(self._actor, TensorGaussianActor)
         self.in_keys = list(self._actor.in_keys)
         self.out_keys = ["action"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs, goal = (tensordict.get(key) for key in self.in_keys)
-        random = exploration_type() in (ExplorationType.RANDOM, None)
+        kind = exploration_type()
+        random = kind in (ExplorationType.RANDOM, None)
+        if not random and kind is not ExplorationType.DETERMINISTIC and self._gaussian:
+            raise NotImplementedError(
+                f"tensor_policy: SAC's actor under ExplorationType.{kind.name}: the tensor path "
+                "draws (RANDOM) or acts deterministically (DETERMINISTIC); set "
+                "collector.tensor_policy=false."
+            )
         tensordict.set(self.out_keys[0], self.act(obs, goal, random))
         return tensordict
 
@@ -51,7 +62,7 @@ class TensorPolicy(TensorDictModuleBase):
         action), then, for an exploration policy and ``random``, :func:`add_gaussian_noise` and
         :func:`random_actions`, in the modules' order."""
         actor = self._actor
-        if isinstance(actor, TensorGaussianActor):
+        if self._gaussian:
             action = actor.sample(obs, goal) if random else actor.deterministic(obs, goal)
         else:
             action = actor(obs, goal)

@@ -98,6 +98,12 @@ def test_a_policy_of_another_layout_is_refused_by_name():
     with pytest.raises(TypeError, match="actor is not agent.py's layout"):
         TensorPolicy(TensorDictSequential(*actor.module[2:]))
     assert isinstance(exploration.module[1], AdditiveGaussianModule)
+    _, sac_actor, _ = learner_of("sac")
+    with (
+        set_exploration_type(ExplorationType.MEAN),
+        pytest.raises(NotImplementedError, match="SAC's actor under .*MEAN"),
+    ):
+        TensorPolicy(sac_actor)(inputs(()))
 
 
 def collect_frames(name: str, tensor_policy: bool, *overrides: str) -> list[TensorDict]:
@@ -162,6 +168,7 @@ def test_the_collected_frames_are_the_sequentials_bit_for_bit(name):
     assert tensor[0].numel() == 100 and not torch.equal(tensor[0]["action"], tensor[1]["action"])
 
 
+@pytest.mark.slow  # eight worker processes started (two collectors of two, on either path)
 def test_two_worker_processes_collect_the_sequentials_frames_with_the_new_weights():
     """The weights reach the workers' copies of the tensor policy (shared memory), so their
     second batch acts on the changed actor, as the sequential policy's workers do."""

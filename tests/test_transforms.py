@@ -70,6 +70,40 @@ def test_env_transform_specs_pass(env_id, double):
     check_env_specs(make_env(env_id, double=double))
 
 
+def test_the_energy_state_joins_the_state_of_other_transforms():
+    """The trajectory and motion energies are added to the env's state spec beside what is
+    there (StepCounter's ``step_count``), as float32 ``[1]`` entries on the goal's device."""
+    env_id = "FetchPickAndPlace-v4"
+    base = GymEnv(env_id)
+    energy = TrajectoryEnergy(**energy_preset(env_id, base))
+    env = TransformedEnv(base, Compose(DoubleToFloat(), StepCounter(), energy))
+    state = env.full_state_spec
+    assert {"step_count", "trajectory_energy", "motion_energy"} <= set(state.keys())
+    for key in ("trajectory_energy", "motion_energy"):
+        assert state[key].shape == (1,) and state[key].dtype == torch.float32
+        assert state[key].device == env.full_observation_spec["achieved_goal"].device
+    check_env_specs(env)
+
+
+def test_a_goal_the_slices_do_not_fit_fails_before_the_first_step():
+    """FetchReach's 3-dim goal has no quaternion at 3:7: the env's specs are refused (by the
+    reset at the latest), naming the slice, before any energy is computed."""
+    with pytest.raises(ValueError, match="quat"):
+        env = TransformedEnv(GymEnv("FetchReach-v4"), TrajectoryEnergy(quat=slice(3, 7)))
+        env.reset()
+
+
+def test_stepping_without_the_transforms_reset_names_the_fix():
+    env_id = "FetchPickAndPlace-v4"
+    env = make_env(env_id)
+    td = env.base_env.reset()  # the base env's reset: no energy state in the tensordict
+    td = env.transform[0](td)  # float32 goals, as the TransformedEnv's own reset would give
+    with pytest.raises(
+        KeyError, match="'motion_energy' missing .* reset the env through the TransformedEnv"
+    ):
+        env.step(env.rand_action(td))
+
+
 def test_stream_equals_functional_on_real_rollouts(rollout):
     env_id, tol, td = rollout
     kwargs = energy_preset(env_id)
@@ -155,6 +189,35 @@ def test_partial_reset_of_a_batched_env_resets_only_that_env():
     assert after["trajectory_energy"][1] == before[1]
 
 
+def test_a_native_autoreset_zeroes_only_the_envs_that_reset():
+    """A batched env with its own auto-reset (a gymnasium vector env) resets inside ``step``;
+    TorchRL then calls the transform's ``_reset_on_native_autoreset`` on the step's output with
+    the ``_reset`` mask (``EnvBase.step_and_maybe_reset``). The envs that reset start from zero
+    energy; the others keep theirs: no TorchRL merge runs after this hook."""
+    energy = TrajectoryEnergy(pos=slice(0, 3), dt=0.04, clip_max=0.5)
+    state = {
+        "trajectory_energy": torch.tensor([[1.5], [2.25], [0.125]]),
+        "transition_energy": torch.tensor([[0.5], [0.75], [0.0625]]),
+        "motion_energy": torch.tensor([[0.3], [0.4], [0.7]]),
+    }
+    td = TensorDict(
+        {
+            "achieved_goal": torch.ones(3, 3),
+            **state,
+            "_reset": torch.tensor([[True], [False], [True]]),
+        },
+        batch_size=[3],
+    )
+    out = energy._reset_on_native_autoreset(td, td)
+    for key, value in state.items():
+        assert out[key].tolist() == [[0.0], value[1].tolist(), [0.0]], key
+    fresh = TensorDict({"achieved_goal": torch.ones(3, 3)}, batch_size=[3])
+    unmasked = TensorDict(state, batch_size=[3])  # a reset of the whole batch
+    for whole in (energy._reset(None, fresh.clone()), energy._reset(unmasked, fresh.clone())):
+        for key in state:  # a first reset, or one without a mask: every env from zero
+            assert whole[key].tolist() == [[0.0]] * 3, key
+
+
 def test_parallel_env_stream_matches_batch():
     env_id = "FetchPickAndPlace-v4"
     makers = [partial(make_env, env_id, seed) for seed in (0, 1)]
@@ -173,20 +236,59 @@ def test_batch_rejects_a_trajectory_that_starts_mid_episode():
     env_id = "FetchPickAndPlace-v4"
     env = TransformedEnv(GymEnv(env_id), Compose(DoubleToFloat(), StepCounter()))
     td = env.rollout(30)
-    with pytest.raises(ValueError, match="mid-episode"):
+    whole = TrajectoryEnergy(**energy_preset(env_id))(td.clone())  # step_count 0 first: taken
+    without_count = TrajectoryEnergy(**energy_preset(env_id))(td.clone().exclude("step_count"))
+    assert torch.equal(
+        whole["next", "trajectory_energy"], without_count["next", "trajectory_energy"]
+    )
+    mid = r"^TrajectoryEnergy: a trajectory starts mid-episode in this batch \(step_count != 0 "
+    mid += r"at its first frame\)\. Collect whole episodes, or put TrajectoryEnergy in the env\.$"
+    with pytest.raises(ValueError, match=mid):
         TrajectoryEnergy(**energy_preset(env_id))(td[10:])
+
+
+def test_the_defaults_are_the_specs_and_the_keys_are_declared():
+    """SPEC §1's defaults (position 0:3, dt 0.04, g 9.81, unit mass, angles wrapped, no clip),
+    and the goal in, the three energies out."""
+    spec = TrajectoryEnergy(
+        pos=slice(0, 3), dt=0.04, gravity=9.81, mass=1.0, wrap_angles=True, clip_max=None
+    )
+    assert TrajectoryEnergy().energy_kwargs == spec.energy_kwargs
+    assert TrajectoryEnergy(dt=1.04).energy_kwargs != spec.energy_kwargs  # the test can tell
+    other = TrajectoryEnergy(pos=slice(3, 6)).energy_kwargs  # the arguments reach the core
+    assert other != spec.energy_kwargs and other == TrajectoryEnergy(pos=(3, 6)).energy_kwargs
+    hand = dict(pos=slice(0, 3), quat=slice(3, 7))
+    wrapped = TrajectoryEnergy(**hand).energy_kwargs  # angles wrapped by default
+    assert wrapped == TrajectoryEnergy(**hand, wrap_angles=True).energy_kwargs
+    assert wrapped != TrajectoryEnergy(**hand, wrap_angles=False).energy_kwargs
+    transform = TrajectoryEnergy(achieved_goal_key="object_pos")
+    assert transform.in_keys == ["object_pos"]
+    assert transform.out_keys == ["transition_energy", "trajectory_energy", "motion_energy"]
 
 
 def test_batch_bad_input():
     transform = TrajectoryEnergy()
+    goals = r"needs 'achieved_goal' and \('next', 'achieved_goal'\) in the data; use a goal-con"
+    goals += r"ditioned env \(gymnasium-robotics through GymEnv\)\."
     no_goal = TensorDict({"observation": torch.zeros(4, 3)}, [4])
-    with pytest.raises(KeyError, match="achieved_goal"):
+    with pytest.raises(KeyError, match=goals):
         transform(no_goal)
+    next_only = TensorDict({("next", "achieved_goal"): torch.zeros(4, 3)}, [4])
+    with pytest.raises(KeyError, match=goals):  # either goal missing is named
+        transform(next_only)
     no_ids = TensorDict(
         {"achieved_goal": torch.zeros(4, 3), ("next", "achieved_goal"): torch.zeros(4, 3)}, [4]
     )
-    with pytest.raises(KeyError, match="traj_ids"):
+    ids = r"traj_ids'\) or \('next', 'done'\) to tell trajectories apart in collected data; "
+    with pytest.raises(KeyError, match=ids + "collect with a TorchRL collector"):
         transform(no_ids)
+    wider = no_ids.clone()
+    wider["next", "achieved_goal"] = torch.zeros(4, 4)
+    with pytest.raises(
+        ValueError,
+        match=r"'achieved_goal' \(4, 3\) and \('next', 'achieved_goal'\) \(4, 4\) disagree",
+    ):
+        transform(wider)
     nan = no_ids.clone()
     nan["next", "done"] = torch.zeros(4, 1, dtype=torch.bool)
     nan["next", "achieved_goal"][1, 0] = float("nan")

@@ -136,12 +136,9 @@ class TrajectoryEnergy(Transform):
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         ag_spec = self.parent.full_observation_spec[self.achieved_goal_key]
-        state_spec = input_spec["full_state_spec"]
-        if state_spec is None:
-            state_spec = Composite(shape=input_spec.shape, device=input_spec.device)
+        state_spec = input_spec["full_state_spec"]  # TorchRL's env always has one: filled here
         for key in (self.trajectory_key, self.motion_key):
             state_spec[key] = self._energy_spec(ag_spec)
-        input_spec["full_state_spec"] = state_spec
         return input_spec
 
     # ---- collected data: batch ------------------------------------------------------------
