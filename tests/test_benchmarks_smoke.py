@@ -185,6 +185,7 @@ def test_training_overhead_workers_keep_the_one_worker_schedule():
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")  # it starts Ray: on the Ray tests' xdist worker (docs/testing.md)
 def test_collector_scaling_quick_writes_its_schema(tmp_path):
     script = SCRIPT.parent / "collector_scaling.py"
     run_quick(script, tmp_path, timeout=600)
