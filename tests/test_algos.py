@@ -24,6 +24,7 @@ CPU = torch.device("cpu")
 def build(*overrides: str):
     cfg = compose("env=fetch_reach", *overrides)
     env = utils.env_maker(cfg.env)()
+    env.set_seed(0)  # one batch for every run: a bf16-vs-fp32 row's error depends on the batch
     actor, policy, normalizers, learner = learners.make_learner(cfg, env, CPU)
     with torch.no_grad():  # as the buffer stores them: no graph
         batch = env.rollout(50, policy, break_when_any_done=False)
@@ -107,7 +108,7 @@ def learners_on_one_batch(algo: str, *variants: list[str]):
     """A learner per list of overrides, all with the same initial nets, and one batch."""
     built = []
     for overrides in variants:
-        torch.manual_seed(0)  # the same initial nets (the env's reset is not seeded)
+        torch.manual_seed(0)  # the same initial nets (and exploration draws) for every variant
         built.append(build(f"algo={algo}", *overrides))
     return [learner for *_, learner, _ in built], built[0][-1]
 
