@@ -16,7 +16,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.envs import TransformedEnv
+from torchrl.envs import EnvBase
 from torchrl.modules import MLP, AdditiveGaussianModule, EGreedyModule, TanhModule, ValueOperator
 
 from torchrl_ebp.her import goal_steps, uniforms
@@ -50,7 +50,7 @@ def make_mlp(in_features: int, out_features: int, cfg: DictConfig) -> MLP:
     return mlp
 
 
-def max_action(env: TransformedEnv) -> float:
+def max_action(env: EnvBase) -> float:
     """``max_u`` of an action space ``[-max_u, max_u]^A`` (the baselines assume that shape)."""
     low, high = env.action_spec_unbatched.space.low, env.action_spec_unbatched.space.high
     max_u = float(high.max())
@@ -61,7 +61,7 @@ def max_action(env: TransformedEnv) -> float:
     return max_u
 
 
-def make_normalizers(cfg: DictConfig, env: TransformedEnv) -> tuple[RunningNormalizer, ...]:
+def make_normalizers(cfg: DictConfig, env: EnvBase) -> tuple[RunningNormalizer, ...]:
     """The obs and goal :class:`~torchrl_ebp.normalizers.RunningNormalizer` of ``env``."""
     norm = dict(
         eps=cfg.normalizer.eps,
@@ -100,7 +100,7 @@ def normalize_modules(normalizers, *, own_stats: bool = True) -> list[TensorDict
     ]
 
 
-def make_actor(cfg: DictConfig, env: TransformedEnv, normalizers, device) -> TensorDictSequential:
+def make_actor(cfg: DictConfig, env: EnvBase, normalizers, device) -> TensorDictSequential:
     """``π(o, g) = max_u·tanh(MLP([ô, ĝ]))``: ``[B, O], [B, G] -> action [B, A]``."""
     action_spec = env.action_spec_unbatched
     in_features = sum(n.size for n in normalizers)
@@ -117,7 +117,7 @@ def make_actor(cfg: DictConfig, env: TransformedEnv, normalizers, device) -> Ten
 
 
 def make_critic(
-    cfg: DictConfig, env: TransformedEnv, normalizers, device, *, own_stats: bool = True
+    cfg: DictConfig, env: EnvBase, normalizers, device, *, own_stats: bool = True
 ) -> TensorDictSequential:
     """``Q(o, g, a) = MLP([ô, ĝ, a/max_u])``: ``-> state_action_value [B, 1]``.
 
@@ -139,7 +139,7 @@ def make_critic(
     ).to(device)
 
 
-def make_exploration(cfg: DictConfig, env: TransformedEnv, actor, device) -> TensorDictSequential:
+def make_exploration(cfg: DictConfig, env: EnvBase, actor, device) -> TensorDictSequential:
     """``actor + N(0, (noise_eps·max_u)²)`` clipped to the action bounds, then with probability
     ``random_eps`` a uniform random action (``EGreedyModule`` on a continuous spec)."""
     action_spec = env.action_spec_unbatched
@@ -161,7 +161,7 @@ def make_exploration(cfg: DictConfig, env: TransformedEnv, actor, device) -> Ten
     )
 
 
-def make_agent(cfg: DictConfig, env: TransformedEnv, device, *, own_stats: bool = True):
+def make_agent(cfg: DictConfig, env: EnvBase, device, *, own_stats: bool = True):
     """Actor, critic and the exploration policy, all reading raw ``observation``/``desired_goal``
     (:func:`make_actor`, :func:`make_critic`, :func:`make_exploration`).
 

@@ -11,7 +11,7 @@ from omegaconf import DictConfig
 from tensor_networks import TensorGaussianActor, TensorTwinCritics, bind_params, read
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
-from torchrl.envs import TransformedEnv
+from torchrl.envs import EnvBase
 from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import SACLoss
 from torchrl.objectives.utils import distance_loss
@@ -112,7 +112,7 @@ class HERSACLoss(HERLossMixin, SACLoss):
             self._weigh_critic = False
 
 
-def make_sac_actor(cfg: DictConfig, env: TransformedEnv, normalizers, device) -> ProbabilisticActor:
+def make_sac_actor(cfg: DictConfig, env: EnvBase, normalizers, device) -> ProbabilisticActor:
     """``a = max_u·tanh(u)``, ``u ~ N(μ(ô, ĝ), σ(ô, ĝ)²)``: one MLP gives ``[μ, σ]``
     (``NormalParamExtractor``: σ by a biased softplus). Deterministic (test) actions are
     ``max_u·tanh(μ)``."""
@@ -138,7 +138,7 @@ def make_sac_actor(cfg: DictConfig, env: TransformedEnv, normalizers, device) ->
     return actor.select_out_keys(*actor.module[-1].out_keys).to(device)
 
 
-def make_sac(cfg: DictConfig, env: TransformedEnv, device):
+def make_sac(cfg: DictConfig, env: EnvBase, device):
     """Actor, twin critics, the exploration policy (the actor's own samples, plus DDPG's noise
     and random actions where ``exploration.*`` > 0; the preset: 30 % random actions), the loss
     and one grouped Adam (actor, critics, ``log α``).

@@ -30,10 +30,11 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
-from torchrl.envs import TransformedEnv
+from torchrl.envs import EnvBase, TransformedEnv
 
 from torchrl_ebp.energy import check_energy_params
 from torchrl_ebp.per import HindsightPERSampler
+from torchrl_ebp.rewards import unwrapped_env
 from torchrl_ebp.sampler import EnergyPrioritizedSampler
 from torchrl_ebp.storage import IndexSelectStorage
 from torchrl_ebp.trajectories import episode_starts
@@ -83,7 +84,7 @@ def seed_everything(seed: int) -> None:
 # -----------
 
 
-def env_maker(env_cfg: DictConfig) -> Callable[[], TransformedEnv]:
+def env_maker(env_cfg: DictConfig) -> Callable[[], EnvBase]:
     """A picklable :func:`~torchrl_ebp.envs.make_goal_env` for the preset ``env_cfg``, without
     the streaming energy (:func:`make_energy` computes it on the collected episodes).
 
@@ -113,7 +114,7 @@ def make_energy(env_cfg: DictConfig) -> TrajectoryEnergy:
     return TrajectoryEnergy(**OmegaConf.to_container(env_cfg.energy))
 
 
-def make_env(env_cfg: DictConfig) -> TransformedEnv:
+def make_env(env_cfg: DictConfig) -> EnvBase:
     """The preset's env in this process; an unknown ``env.id`` lists the presets."""
     try:
         return env_maker(env_cfg)()
@@ -124,9 +125,9 @@ def make_env(env_cfg: DictConfig) -> TransformedEnv:
         ) from err
 
 
-def gym_env(env: TransformedEnv):
+def gym_env(env: EnvBase):
     """The unwrapped gymnasium env inside ``make_goal_env``'s env."""
-    return env.base_env._env.unwrapped
+    return unwrapped_env(env)
 
 
 def evaluation_scores(test: TensorDictBase, reward_fn: Callable) -> tuple[float, float]:
@@ -155,7 +156,7 @@ def moved_share(frames: TensorDictBase) -> torch.Tensor:
     return object_moved(*goals, episode, int(first.sum())).double().mean()
 
 
-def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> None:
+def check_env(env: EnvBase, env_cfg: DictConfig, reward_fn: Callable) -> None:
     """Checks the preset ``env_cfg`` against the live env before any training work.
 
     Goal size, horizon and ``dt`` must match, the energy slices must fit the goal, and
@@ -180,7 +181,8 @@ def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> 
         raise ValueError(
             f"{env_cfg.id} has dt={unwrapped.dt} but env.energy.dt={env_cfg.energy.dt}: {hint}."
         )
-    horizon = env.base_env._env.spec.max_episode_steps
+    base = env.base_env if isinstance(env, TransformedEnv) else env  # the GymWrapper
+    horizon = base._env.spec.max_episode_steps  # its gymnasium env's TimeLimit
     if horizon != env_cfg.horizon:
         raise ValueError(
             f"{env_cfg.id} has episodes of {horizon} steps but env.horizon={env_cfg.horizon}: "
@@ -189,7 +191,7 @@ def check_env(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable) -> 
     check_reward_fn(env, env_cfg, reward_fn, hint)
 
 
-def check_reward_fn(env: TransformedEnv, env_cfg: DictConfig, reward_fn: Callable, hint: str):
+def check_reward_fn(env: EnvBase, env_cfg: DictConfig, reward_fn: Callable, hint: str):
     """``reward_fn`` against the env's own ``compute_reward`` on the goals of a random episode,
     on hindsight goals 1, 2, 4, ... steps ahead and on goals moved 1 mm to 1 m away from the
     achieved position: distances on both sides of every threshold."""

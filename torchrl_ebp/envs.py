@@ -33,7 +33,8 @@ except Exception as err:
         + (INSTALL_HINT if gl is None else GL_HINT.format(gl=gl))
     ) from err
 
-from torchrl.envs import Compose, DoubleToFloat, GymEnv, TransformedEnv
+import numpy as np
+from torchrl.envs import EnvBase, GymWrapper, TransformedEnv
 from torchrl.envs.libs.gym import default_info_dict_reader
 
 from torchrl_ebp.presets import energy_preset
@@ -46,17 +47,23 @@ class UnknownEnvError(ValueError):
 
 def make_goal_env(
     env_id: str, energy: dict | None = None, *, stream_energy: bool = True
-) -> TransformedEnv:
-    """``GymEnv(env_id)`` with ``is_success`` read from the info dict, float32 entries and the
-    streaming trajectory energy (``("next", "transition_energy")``, ``("next",
-    "trajectory_energy")``, see :class:`~torchrl_ebp.TrajectoryEnergy`).
+) -> EnvBase:
+    """The gymnasium env ``env_id`` in a TorchRL ``GymWrapper``, with ``is_success`` read from
+    the info dict, float32 observations and the streaming trajectory energy (``("next",
+    "transition_energy")``, ``("next", "trajectory_energy")``, see
+    :class:`~torchrl_ebp.TrajectoryEnergy`) in a ``TransformedEnv``.
+
+    The observations are cast to float32 inside gymnasium (:func:`float32_observations`), not by
+    a ``DoubleToFloat`` transform: the same values, keys and specs (both round to nearest), about
+    0.1 ms less per env step (``docs/benchmarks.md``).
 
     Args:
         env_id: a gymnasium-robotics id, e.g. ``"FetchPush-v4"``.
         energy: ``TrajectoryEnergy`` keyword arguments; defaults to ``energy_preset(env_id)``.
-        stream_energy: ``False`` leaves the energy out of the env, for a pipeline that
-            computes it on the collected episodes (``TrajectoryEnergy(**energy)(batch)``,
-            about 0.3 ms less per env step; the numbers agree to float tolerance).
+        stream_energy: ``False`` leaves the energy out (the ``GymWrapper`` itself is returned),
+            for a pipeline that computes it on the collected episodes
+            (``TrajectoryEnergy(**energy)(batch)``, about 0.3 ms less per env step; the numbers
+            agree to float tolerance).
 
     Simulator problems (no MuJoCo, a broken GL backend) raise ``RuntimeError`` with a hint; an
     unknown id raises :class:`UnknownEnvError`.
@@ -67,7 +74,7 @@ def make_goal_env(
         import gymnasium_robotics
 
         gymnasium.register_envs(gymnasium_robotics)
-        env = GymEnv(env_id)
+        env = GymWrapper(float32_observations(gymnasium.make(env_id)))
     except gymnasium.error.DependencyNotInstalled as err:
         raise RuntimeError(f"{env_id} needs MuJoCo: {err}. {INSTALL_HINT}") from err
     except ModuleNotFoundError as err:
@@ -87,6 +94,32 @@ def make_goal_env(
         raise
     env.set_info_dict_reader(default_info_dict_reader(["is_success"]))
     if not stream_energy:
-        return TransformedEnv(env, DoubleToFloat())
+        return env
     energy = energy_preset(env_id, env) if energy is None else energy
-    return TransformedEnv(env, Compose(DoubleToFloat(), TrajectoryEnergy(**energy)))
+    return TransformedEnv(env, TrajectoryEnergy(**energy))
+
+
+def float32_observations(env):
+    """``env`` (a gymnasium env with a ``Dict`` of float64 ``Box`` observations, as every
+    gymnasium-robotics goal task) with each entry cast to float32, its space too."""
+    import gymnasium
+    from gymnasium import spaces
+
+    space = env.observation_space
+    if not isinstance(space, spaces.Dict) or not all(
+        isinstance(box, spaces.Box) for box in space.spaces.values()
+    ):
+        raise TypeError(f"float32_observations: expected a Dict of Box spaces, got {space}.")
+    float32 = spaces.Dict(
+        {
+            key: spaces.Box(
+                box.low.astype(np.float32), box.high.astype(np.float32), box.shape, np.float32
+            )
+            for key, box in space.items()
+        }
+    )
+    return gymnasium.wrappers.TransformObservation(env, _as_float32, float32)
+
+
+def _as_float32(observation: dict) -> dict:
+    return {key: value.astype(np.float32) for key, value in observation.items()}

@@ -31,6 +31,7 @@ __all__ = [
     "hand_reward",
     "reward_fn_for_env",
     "reward_fn_for_id",
+    "unwrapped_env",
 ]
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -290,8 +291,9 @@ def reward_fn_for_id(env_id: str) -> RewardFn:
     return hand_reward(**HAND_TASKS[task])
 
 
-def _goal_env(env: Any) -> Any:
-    """The innermost gymnasium env of a gym env, a torchrl GymEnv/GymWrapper or TransformedEnv."""
+def unwrapped_env(env: Any) -> Any:
+    """The innermost (unwrapped) gymnasium env of a gymnasium env, a TorchRL ``GymEnv``/
+    ``GymWrapper`` or a ``TransformedEnv`` of one."""
     while True:
         if hasattr(env, "base_env"):  # torchrl TransformedEnv
             env = env.base_env
@@ -315,7 +317,7 @@ def reward_fn_for_env(env: Any) -> RewardFn:
         MujocoPyManipulateEnv,
     )
 
-    goal_env = _goal_env(env)
+    goal_env = unwrapped_env(env)
     if not isinstance(
         goal_env, (MujocoFetchEnv, MujocoPyFetchEnv, MujocoManipulateEnv, MujocoPyManipulateEnv)
     ):

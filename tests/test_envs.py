@@ -1,0 +1,81 @@
+"""make_goal_env: float32 observations cast inside gymnasium give what TorchRL's DoubleToFloat
+gives, bit for bit (frames, specs), with and without the streaming energy; bad spaces refused."""
+
+import gymnasium as gym
+import gymnasium_robotics
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import Compose, DoubleToFloat, GymEnv, TransformedEnv
+from torchrl.envs.libs.gym import default_info_dict_reader
+
+from torchrl_ebp import TrajectoryEnergy, energy_preset, make_goal_env
+from torchrl_ebp.envs import float32_observations
+from torchrl_ebp.rewards import unwrapped_env
+
+gym.register_envs(gymnasium_robotics)
+
+ENVS = ["FetchPush-v4", "HandManipulateBlockFull-v1"]
+
+
+def reference_env(env_id: str, stream_energy: bool):
+    """The env as TorchRL builds it: GymEnv, is_success from the info dict, DoubleToFloat."""
+    base = GymEnv(env_id)
+    base.set_info_dict_reader(default_info_dict_reader(["is_success"]))
+    transforms = [DoubleToFloat()]
+    if stream_energy:
+        transforms.append(TrajectoryEnergy(**energy_preset(env_id, base)))
+    return TransformedEnv(base, Compose(*transforms))
+
+
+def scripted_rollout(env, steps: int, seed: int):
+    """``steps`` steps (past one episode end) from ``set_seed(seed)`` with actions drawn from
+    a generator of their own, spread over the action box (the object moves in some)."""
+    env.set_seed(seed)
+    generator = torch.Generator().manual_seed(seed + 1)
+    shape = env.action_spec.shape
+
+    def policy(td):
+        return td.set("action", torch.rand(shape, generator=generator) * 2 - 1)
+
+    return env.rollout(steps, policy, break_when_any_done=False)
+
+
+@pytest.mark.parametrize("stream_energy", [False, True])
+@pytest.mark.parametrize("env_id", ENVS)
+def test_frames_and_specs_equal_torchrls_double_to_float(env_id, stream_energy):
+    ours = make_goal_env(env_id, stream_energy=stream_energy)
+    theirs = reference_env(env_id, stream_energy)
+    horizon = theirs.base_env._env.spec.max_episode_steps
+    a, b = (scripted_rollout(env, horizon + 7, seed=123) for env in (ours, theirs))
+    keys = set(b.keys(True, True))
+    assert set(a.keys(True, True)) == keys
+    assert {("next", "is_success"), "observation", "achieved_goal", "desired_goal"} <= keys
+    assert (("next", "trajectory_energy") in keys) is stream_energy
+    for key in keys:
+        assert a[key].dtype == b[key].dtype, key
+        assert torch.equal(a[key], b[key]), key
+    assert a["observation"].dtype == torch.float32
+    assert a["next", "done"].sum() == 1  # the rollout crossed an episode end (and its reset)
+    assert ours.full_observation_spec == theirs.full_observation_spec
+    assert ours.full_reward_spec == theirs.full_reward_spec
+    assert ours.full_done_spec == theirs.full_done_spec
+    assert ours.full_action_spec == theirs.full_action_spec
+    assert unwrapped_env(ours) is ours.base_env._env.unwrapped if stream_energy else ours._env.unwrapped
+
+
+def test_the_cast_rounds_each_entry_to_nearest_and_types_the_space():
+    env = float32_observations(gym.make("FetchReach-v4"))
+    assert all(box.dtype == np.float32 for box in env.observation_space.spaces.values())
+    env.reset(seed=5)
+    cast, *_ = env.step(np.full(4, 0.37, dtype=np.float32))
+    raw = env.unwrapped._get_obs()  # the same state's float64 values, before the wrapper
+    for key, value in raw.items():
+        assert value.dtype == np.float64 and cast[key].dtype == np.float32
+        assert np.array_equal(cast[key], value.astype(np.float32))
+        assert np.array_equal(cast[key], torch.tensor(value).float().numpy())
+
+
+def test_a_space_that_is_not_a_dict_of_boxes_is_refused_by_name():
+    with pytest.raises(TypeError, match="float32_observations: expected a Dict of Box"):
+        float32_observations(gym.make("CartPole-v1"))
