@@ -10,9 +10,11 @@ Usage::
 
 Each process builds ``overhead_arms``' arms (the recipe's learner for every ``--algos`` ×
 ``--samplers``, the DDPG ``ebp`` arm again with ``collector.tensor_policy=false`` unless
-``--no-sequential``, and ``bare_ddpg_her.py``) and runs ``--epochs`` epochs of each, the arms in
-turn every cycle, each epoch closed by its test episodes and checkpoint; seconds per run-epoch
-are split into collect, sample, update, test and checkpoint. The targets (issue 39; PASS /
+``--no-sequential``, again with ``collector.batch_episodes=true`` unless ``--no-batched``, and
+``bare_ddpg_her.py``, also on a vector env of a cycle's episodes unless ``--no-batched``) and
+runs ``--epochs`` epochs of each, the arms in turn every cycle, each epoch closed by its test
+episodes and checkpoint; seconds per run-epoch are split into collect, sample, update, test and
+checkpoint. The targets (issue 39; PASS /
 MISS, never asserted): the recipe's DDPG ``ebp`` run-epoch ≤ 1.05× the bare loop's, its
 collection ≤ 1.2× the bare loop's, SAC's run-epoch ≤ 1.5× DDPG's. Ratios are taken within
 each process (the same load) and then their median over the processes. Details:
@@ -41,10 +43,19 @@ TARGETS = (  # (name, numerator arm, denominator arm, phase or "total", threshol
 # the DDPG ebp arm once more, its policies stepped as TensorDictSequentials (the recipe before
 # collector.tensor_policy): the tensor policy's gain, in the same processes
 SEQUENTIAL = ("ddpg_ebp_sequential", "ddpg", "ebp", ("collector.tensor_policy=false",))
+# the DDPG ebp arm with each cycle's (and each test's) episodes stepping together in one vector
+# env (collector.batch_episodes=true), and the bare loop stepping its episodes the same way
+BATCHED = ("ddpg_ebp_batched", "ddpg", "ebp", ("collector.batch_episodes=true",))
 GAINS = (  # (name, arm, reference arm, phase): ratios reported, no target
     ("tensor_policy_collect_vs_sequential", "ddpg_ebp", "ddpg_ebp_sequential", "collect"),
     ("tensor_policy_run_epoch_vs_sequential", "ddpg_ebp", "ddpg_ebp_sequential", "total"),
     ("sequential_collect_vs_bare", "ddpg_ebp_sequential", "bare", "collect"),
+    ("batched_collect_vs_bare", "ddpg_ebp_batched", "bare", "collect"),
+    ("batched_run_epoch_vs_bare", "ddpg_ebp_batched", "bare", "total"),
+    ("batched_collect_vs_unbatched", "ddpg_ebp_batched", "ddpg_ebp", "collect"),
+    ("batched_test_vs_unbatched", "ddpg_ebp_batched", "ddpg_ebp", "test"),
+    ("batched_collect_vs_bare_vector", "ddpg_ebp_batched", "bare_vector", "collect"),
+    ("batched_run_epoch_vs_bare_vector", "ddpg_ebp_batched", "bare_vector", "total"),
 )
 
 
@@ -62,9 +73,19 @@ def parse_args(argv=None):
         action="store_false",
         help="leave out the DDPG ebp arm with collector.tensor_policy=false",
     )
+    parser.add_argument(
+        "--no-batched",
+        dest="batched",
+        action="store_false",
+        help="leave out the DDPG ebp arm with collector.batch_episodes=true and the bare loop "
+        "on a vector env of a cycle's episodes",
+    )
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--quick", action="store_true", help="FetchReach, 2 cycles of 2 updates")
     parser.add_argument("--out", type=Path, help="folder for the JSON (default benchmarks/results)")
+    parser.add_argument(
+        "--suffix", default="", help="added to the JSON's name (campaign_overhead_ENV{suffix})"
+    )
     parser.add_argument("--process", type=int, help=argparse.SUPPRESS)  # a child: its index
     parser.add_argument("--child-out", type=Path, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
@@ -94,11 +115,15 @@ def child(args) -> None:
         (f"{a}_{s}", a, s, ()) for a in args.algos.split(",") for s in args.samplers.split(",")
     ]
     arms = []
-    for name, algo, sampler, extra in [*specs, *([SEQUENTIAL] if args.sequential else [])]:
+    optional = [*([SEQUENTIAL] if args.sequential else []), *([BATCHED] if args.batched else [])]
+    for name, algo, sampler, extra in [*specs, *optional]:
         arm = RecipeArm(sampler, {**sched, "algo": algo}, seed, extra)
         arm.name = name
         arms.append(arm)
     arms.append(BareArm(arms[0].cfg, seed, 1))
+    if args.batched:  # a cycle's episodes (and the test's) in one SyncVectorEnv
+        arms.append(BareArm(arms[0].cfg, seed, sched["episodes_per_cycle"]))
+        arms[-1].name = "bare_vector"
     try:
         for arm in arms:
             arm.cycle(timed=False)  # warm-up
@@ -175,7 +200,7 @@ def main(argv=None) -> None:
         targets=ratios(records),
         gains=ratios(records, GAINS),
     )
-    name = f"campaign_overhead_{schedule(args)['env']}.json"
+    name = f"campaign_overhead_{schedule(args)['env']}{args.suffix}.json"
     (out / name).write_text(json.dumps(report, indent=2) + "\n")
     print_report(report)
     print(f"\nwrote {out / name}")

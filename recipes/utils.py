@@ -84,14 +84,17 @@ def seed_everything(seed: int) -> None:
 # -----------
 
 
-def env_maker(env_cfg: DictConfig) -> Callable[[], EnvBase]:
+def env_maker(env_cfg: DictConfig, num_envs: int = 1) -> Callable[[], EnvBase]:
     """A picklable :func:`~torchrl_ebp.envs.make_goal_env` for the preset ``env_cfg``, without
-    the streaming energy (:func:`make_energy` computes it on the collected episodes).
+    the streaming energy (:func:`make_energy` computes it on the collected episodes);
+    ``num_envs > 1``: that many copies of the task stepping together in one vector env.
 
     Collector processes and Ray actors unpickle it, so it refers to the package only.
     """
     energy = OmegaConf.to_container(env_cfg.energy)
-    return functools.partial(make_goal_env, env_cfg.id, energy, stream_energy=False)
+    return functools.partial(
+        make_goal_env, env_cfg.id, energy, stream_energy=False, num_envs=num_envs
+    )
 
 
 def make_reward_fn(env_cfg: DictConfig) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:

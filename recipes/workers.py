@@ -9,7 +9,6 @@ reported as :class:`WorkerFailure` (worker, env, exit code or node) instead of a
 
 from __future__ import annotations
 
-import functools
 import os
 import re
 import time
@@ -23,7 +22,6 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.collectors.distributed import RayCollector
-from torchrl.envs import SerialEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.weight_update import SharedMemWeightSyncScheme
 from utils import env_maker, resolve_threads, worker_episodes
@@ -86,9 +84,10 @@ def make_collector(
     Episodes never end early in these tasks (they are truncated at ``T``), so a batch of
     ``episodes·T`` frames per worker is exactly ``episodes`` whole episodes; the first and every
     following batch start on a reset (:func:`collect`). With ``collector.batch_episodes=true``
-    each worker steps its ``episodes`` together in one ``SerialEnv`` (one policy call a step for
-    all of them); each episode stays contiguous in the flat batch, and each env gets its own seed
-    of the chain ``set_seed`` starts (as the workers do).
+    each worker steps its ``episodes`` together in one gymnasium vector env under one
+    ``GymWrapper`` (one policy call and one TorchRL step a step for all of them; the episodes a
+    ``SerialEnv`` of them gives: each env gets its own seed of the chain ``set_seed`` starts, as
+    the workers do); each episode stays contiguous in the flat batch.
 
     - ``backend=local``: one worker runs in this process; ``N > 1`` workers run one env each in
       ``MultiSyncCollector`` processes (measured faster than one ``ParallelEnv``,
@@ -106,9 +105,8 @@ def make_collector(
         env_device="cpu",
         storing_device="cpu",
     )
-    make = env_maker(cfg.env)
-    if cfg.collector.batch_episodes and episodes > 1:  # picklable for worker processes/actors
-        make = functools.partial(SerialEnv, episodes, make)
+    batched = cfg.collector.batch_episodes and episodes > 1
+    make = env_maker(cfg.env, episodes if batched else 1)  # picklable for processes and actors
     if cfg.collector.backend == "ray":
         return _ray_collector(cfg, make, policy, deterministic, device, **kwargs)
     local = dict(

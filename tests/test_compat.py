@@ -109,3 +109,17 @@ def test_the_dispatch_mode_of_the_counters_exists():
     from torch.utils import _python_dispatch
 
     assert hasattr(_python_dispatch, "TorchDispatchMode"), "torch moved TorchDispatchMode"
+
+
+def test_next_seed_is_the_seed_set_seed_returns():
+    """``_compat.next_seed`` is what ``EnvBase.set_seed`` returns and ``SerialEnv`` chains: a
+    SerialEnv of 3 returns three steps of it."""
+    from torchrl.envs import SerialEnv
+    from torchrl.envs.libs.gym import GymEnv
+
+    env = GymEnv("Pendulum-v1")
+    assert env.set_seed(1234) == _compat.next_seed(1234) != 1234
+    serial = SerialEnv(3, lambda: GymEnv("Pendulum-v1"))
+    expected = _compat.next_seed(_compat.next_seed(_compat.next_seed(99)))
+    assert serial.set_seed(99) == expected
+    serial.close()

@@ -1,12 +1,14 @@
 """make_goal_env: float32 observations cast inside gymnasium give what TorchRL's DoubleToFloat
 gives, bit for bit (frames, specs), with and without the streaming energy; bad spaces refused."""
 
+import functools
+
 import gymnasium as gym
 import gymnasium_robotics
 import numpy as np
 import pytest
 import torch
-from torchrl.envs import Compose, DoubleToFloat, GymEnv, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat, GymEnv, SerialEnv, TransformedEnv
 from torchrl.envs.libs.gym import default_info_dict_reader
 
 from torchrl_ebp import TrajectoryEnergy, energy_preset, make_goal_env
@@ -61,7 +63,11 @@ def test_frames_and_specs_equal_torchrls_double_to_float(env_id, stream_energy):
     assert ours.full_reward_spec == theirs.full_reward_spec
     assert ours.full_done_spec == theirs.full_done_spec
     assert ours.full_action_spec == theirs.full_action_spec
-    assert unwrapped_env(ours) is ours.base_env._env.unwrapped if stream_energy else ours._env.unwrapped
+    assert (
+        unwrapped_env(ours) is ours.base_env._env.unwrapped
+        if stream_energy
+        else ours._env.unwrapped
+    )
 
 
 def test_the_cast_rounds_each_entry_to_nearest_and_types_the_space():
@@ -79,3 +85,64 @@ def test_the_cast_rounds_each_entry_to_nearest_and_types_the_space():
 def test_a_space_that_is_not_a_dict_of_boxes_is_refused_by_name():
     with pytest.raises(TypeError, match="float32_observations: expected a Dict of Box"):
         float32_observations(gym.make("CartPole-v1"))
+
+
+@pytest.mark.parametrize("stream_energy", [False, True])
+def test_a_vector_env_gives_what_a_serial_env_of_the_same_envs_gives(stream_energy):
+    """``num_envs=3``: one gymnasium SyncVectorEnv under one GymWrapper, against TorchRL's
+    ``SerialEnv`` of 3 single envs seeded with the same seed: the same frames bit for bit across
+    an episode end and its reset (so the same initial states: env i seeded along set_seed's
+    chain), the same specs and the same returned seed."""
+    env_id = "FetchPush-v4"
+    ours = make_goal_env(env_id, stream_energy=stream_energy, num_envs=3)
+    theirs = SerialEnv(3, functools.partial(make_goal_env, env_id, stream_energy=stream_energy))
+    assert ours.batch_size == theirs.batch_size == (3,)
+    assert ours.set_seed(77) == theirs.set_seed(77)
+    a, b = (scripted_rollout(env, 50 + 4, seed=77) for env in (ours, theirs))
+    keys = set(b.keys(True, True))
+    assert set(a.keys(True, True)) == keys
+    for key in keys:
+        assert torch.equal(a[key], b[key]), key
+    goals = a["desired_goal"][:, 0]
+    assert len({tuple(goal.tolist()) for goal in goals}) == 3  # three different episodes
+    assert a["next", "done"][:, 49].all() and not a["next", "done"][:, :49].any()
+    for spec in ("full_observation_spec", "full_done_spec", "full_reward_spec"):
+        mine, serial = getattr(ours, spec), getattr(theirs, spec)  # SerialEnv's says cpu
+        assert set(mine.keys(True, True)) == set(serial.keys(True, True))
+        assert all(mine[key] == serial[key] for key in serial.keys(True, True)), spec
+    assert unwrapped_env(ours) is ours_first_env(ours, stream_energy)
+    theirs.close()
+
+
+def ours_first_env(env, stream_energy):
+    base = env.base_env if stream_energy else env
+    return base._env.envs[0].unwrapped
+
+
+def test_a_partial_reset_resets_only_the_envs_it_names():
+    """``_reset`` = [True, False]: env 0 starts a new episode (the draw a SerialEnv's env 0
+    makes), env 1 keeps its state."""
+    envs = [
+        make_goal_env("FetchPush-v4", stream_energy=False, num_envs=2),
+        SerialEnv(2, functools.partial(make_goal_env, "FetchPush-v4", stream_energy=False)),
+    ]
+    out = []
+    for env in envs:
+        env.set_seed(5)
+        td = env.reset()
+        td = env.step(td.set("action", torch.full((2, 4), 0.5)))["next"]
+        before = td["observation"].clone()
+        td["_reset"] = torch.tensor([[True], [False]])
+        reset = env.reset(td)
+        assert torch.equal(reset["observation"][1], before[1])
+        assert not torch.equal(reset["observation"][0], before[0])
+        out.append(reset)
+    assert torch.equal(out[0]["observation"], out[1]["observation"])
+    assert torch.equal(out[0]["desired_goal"], out[1]["desired_goal"])
+    envs[1].close()
+
+
+@pytest.mark.parametrize("num_envs", [0, -2, 1.5, True, "2"])
+def test_a_bad_num_envs_is_refused_by_name(num_envs):
+    with pytest.raises(ValueError, match=r"num_envs=.*expected an int >= 1"):
+        make_goal_env("FetchReach-v4", num_envs=num_envs)

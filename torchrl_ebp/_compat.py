@@ -65,3 +65,11 @@ def plain_leaves(table: TensorDict):
 def new_tensordict(source: dict, batch_size, device) -> TensorDict:
     """A ``TensorDict`` of already-checked leaves, built without validation."""
     return TensorDict._new_unsafe(source, batch_size=batch_size, device=device)
+
+
+def next_seed(seed: int) -> int:
+    """The seed ``EnvBase.set_seed(seed)`` returns, which ``SerialEnv`` hands its next env
+    (``torchrl._utils.seed_generator``)."""
+    from torchrl._utils import seed_generator
+
+    return seed_generator(seed)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["UnknownEnvError", "make_goal_env"]
+__all__ = ["ChainSeededVectorEnv", "UnknownEnvError", "float32_observations", "make_goal_env"]
 
 INSTALL_HINT = (
     "install the simulator stack pinned in pyproject.toml: pip install 'mujoco>=3.3,<3.4' "
@@ -33,10 +33,14 @@ except Exception as err:
         + (INSTALL_HINT if gl is None else GL_HINT.format(gl=gl))
     ) from err
 
+import functools
+
 import numpy as np
+from torchrl.data import Unbounded
 from torchrl.envs import EnvBase, GymWrapper, TransformedEnv
 from torchrl.envs.libs.gym import default_info_dict_reader
 
+from torchrl_ebp._compat import next_seed
 from torchrl_ebp.presets import energy_preset
 from torchrl_ebp.transforms import TrajectoryEnergy
 
@@ -46,7 +50,7 @@ class UnknownEnvError(ValueError):
 
 
 def make_goal_env(
-    env_id: str, energy: dict | None = None, *, stream_energy: bool = True
+    env_id: str, energy: dict | None = None, *, stream_energy: bool = True, num_envs: int = 1
 ) -> EnvBase:
     """The gymnasium env ``env_id`` in a TorchRL ``GymWrapper``, with ``is_success`` read from
     the info dict, float32 observations and the streaming trajectory energy (``("next",
@@ -54,8 +58,8 @@ def make_goal_env(
     :class:`~torchrl_ebp.TrajectoryEnergy`) in a ``TransformedEnv``.
 
     The observations are cast to float32 inside gymnasium (:func:`float32_observations`), not by
-    a ``DoubleToFloat`` transform: the same values, keys and specs (both round to nearest), about
-    0.1 ms less per env step (``docs/benchmarks.md``).
+    a ``DoubleToFloat`` transform: the same values, keys and specs (both round to nearest), one
+    TorchRL transform less per step (``docs/benchmarks.md``).
 
     Args:
         env_id: a gymnasium-robotics id, e.g. ``"FetchPush-v4"``.
@@ -64,17 +68,64 @@ def make_goal_env(
             for a pipeline that computes it on the collected episodes
             (``TrajectoryEnergy(**energy)(batch)``, about 0.3 ms less per env step; the numbers
             agree to float tolerance).
+        num_envs: ``N > 1`` steps ``N`` copies of the task in one gymnasium ``SyncVectorEnv``
+            (batch size ``[N]``, TorchRL's resets: ``AutoresetMode.DISABLED``), seeded as a
+            ``SerialEnv`` of ``N`` of them seeds its envs (:class:`ChainSeededVectorEnv`): the
+            same episodes as that ``SerialEnv``, with one TorchRL step for all ``N``.
 
     Simulator problems (no MuJoCo, a broken GL backend) raise ``RuntimeError`` with a hint; an
     unknown id raises :class:`UnknownEnvError`.
     """
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"make_goal_env: num_envs={num_envs!r}; expected an int >= 1.")
+    env = _gym_wrapper(env_id, num_envs)
+    batch = () if num_envs == 1 else (num_envs,)
+    spec = {"is_success": Unbounded(batch)}  # float32, as TorchRL's default for one env
+    env.set_info_dict_reader(default_info_dict_reader(["is_success"], spec=spec))
+    if not stream_energy:
+        return env
+    energy = energy_preset(env_id, env) if energy is None else energy
+    return TransformedEnv(env, TrajectoryEnergy(**energy))
+
+
+class ChainSeededVectorEnv(GymWrapper):
+    """A ``GymWrapper`` of a gymnasium ``SyncVectorEnv`` of ``N`` envs whose ``set_seed(s)``
+    seeds env ``i`` with the ``i``-th seed of TorchRL's chain from ``s`` (``s``,
+    its next seed, ...) and returns the seed after the last, as ``SerialEnv`` does
+    (gymnasium alone would seed them ``s, s + 1, ...``, the next call's seeds overlapping)."""
+
+    def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
+        seeds = self._seeds(seed, static_seed)
+        self.reset(seed=None if seed is None else seeds[:-1])
+        return seeds[-1]
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.set_seed(seed)
+
+    def _seeds(self, seed: int | None, static_seed: bool) -> list:
+        seeds = [seed]
+        for _ in range(self.batch_size[0]):
+            nxt = seeds[-1] if seed is None or static_seed else next_seed(seeds[-1])
+            seeds.append(nxt)
+        return seeds
+
+
+def _gym_wrapper(env_id: str, num_envs: int) -> GymWrapper:
+    """``GymWrapper`` of ``float32_observations(gymnasium.make(env_id))`` (``num_envs`` of them in
+    a :class:`ChainSeededVectorEnv`), the simulator's problems turned into hints."""
     import gymnasium
 
     try:
         import gymnasium_robotics
 
         gymnasium.register_envs(gymnasium_robotics)
-        env = GymWrapper(float32_observations(gymnasium.make(env_id)))
+        if num_envs == 1:
+            return GymWrapper(_float32_env(env_id))
+        vector = gymnasium.vector.SyncVectorEnv(
+            [functools.partial(_float32_env, env_id)] * num_envs,
+            autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED,
+        )
+        return ChainSeededVectorEnv(vector)
     except gymnasium.error.DependencyNotInstalled as err:
         raise RuntimeError(f"{env_id} needs MuJoCo: {err}. {INSTALL_HINT}") from err
     except ModuleNotFoundError as err:
@@ -92,11 +143,12 @@ def make_goal_env(
                 f"{env_id}: {type(err).__name__}: {err}. {GL_HINT.format(gl=gl)}"
             ) from err
         raise
-    env.set_info_dict_reader(default_info_dict_reader(["is_success"]))
-    if not stream_energy:
-        return env
-    energy = energy_preset(env_id, env) if energy is None else energy
-    return TransformedEnv(env, TrajectoryEnergy(**energy))
+
+
+def _float32_env(env_id: str):
+    import gymnasium
+
+    return float32_observations(gymnasium.make(env_id))
 
 
 def float32_observations(env):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from torchrl_ebp.rewards import unwrapped_env
+
 __all__ = ["energy_preset"]
 
 # (env-id prefix, pos slice, quat slice, E_max)
@@ -16,11 +18,7 @@ _DEFAULT_DT = 0.04
 
 def _env_dt(env: Any) -> float:
     """``dt`` of a gymnasium env, a TorchRL ``GymEnv`` or a ``TransformedEnv`` around one."""
-    inner = env
-    for attr in ("base_env", "_env"):  # TransformedEnv -> GymEnv -> gym.Env
-        inner = getattr(inner, attr, inner)
-    unwrapped = getattr(inner, "unwrapped", inner)
-    dt = getattr(unwrapped, "dt", None)
+    dt = getattr(unwrapped_env(env), "dt", None)
     if dt is None:
         raise ValueError(
             f"energy_preset: cannot read dt from env {type(env).__name__}; pass env=None and "

@@ -293,12 +293,15 @@ def reward_fn_for_id(env_id: str) -> RewardFn:
 
 def unwrapped_env(env: Any) -> Any:
     """The innermost (unwrapped) gymnasium env of a gymnasium env, a TorchRL ``GymEnv``/
-    ``GymWrapper`` or a ``TransformedEnv`` of one."""
+    ``GymWrapper`` or a ``TransformedEnv`` of one; of a gymnasium ``SyncVectorEnv``, its first
+    env's (they are copies of one task)."""
     while True:
         if hasattr(env, "base_env"):  # torchrl TransformedEnv
             env = env.base_env
         elif hasattr(env, "_env"):  # torchrl GymWrapper / GymEnv
             env = env._env
+        elif isinstance(getattr(env, "envs", None), (list, tuple)) and env.envs:  # SyncVectorEnv
+            env = env.envs[0]
         else:
             return getattr(env, "unwrapped", env)
 
