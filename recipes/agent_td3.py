@@ -10,7 +10,7 @@ from agent import make_agent, max_action
 from losses import HERLossMixin, make_loss_optimizer
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from torchrl.envs import TransformedEnv
+from torchrl.envs import EnvBase
 from torchrl.objectives import TD3Loss
 
 
@@ -53,7 +53,7 @@ class HERTD3Loss(HERLossMixin, TD3Loss):
         return -q.mean() + self.action_l2 * penalty, {"action_penalty": penalty.detach()}
 
 
-def make_td3(cfg: DictConfig, env: TransformedEnv, device):
+def make_td3(cfg: DictConfig, env: EnvBase, device):
     """Actor, twin critics (one module, stacked by the loss), DDPG's exploration, the loss and
     one grouped Adam (actor, critics).
 

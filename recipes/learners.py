@@ -16,7 +16,7 @@ from agent_td3 import make_td3
 from losses import make_loss, make_optimizers
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from torchrl.envs import TransformedEnv
+from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate
 
 
@@ -116,7 +116,7 @@ def sac_update(learner: Learner, batch, update_actor: bool):
 UPDATES = {"ddpg": ddpg_update, "td3": td3_update, "sac": sac_update}
 
 
-def make_learner(cfg: DictConfig, env: TransformedEnv, device):
+def make_learner(cfg: DictConfig, env: EnvBase, device):
     """The ``cfg.algo.name`` learner, its networks and the normalisers they share.
 
     Returns:

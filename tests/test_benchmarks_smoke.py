@@ -326,3 +326,14 @@ def test_campaign_ratios_are_per_process_then_their_median():
         campaign_overhead.ratios([{"ddpg_ebp": record(1, 1), "bare": record(1, 1)}])[-1]["name"]
         == "recipe_collect_vs_bare"
     )  # no SAC arm: no SAC ratio
+
+
+@pytest.mark.slow
+def test_env_paths_quick_times_every_path_and_writes_its_schema(tmp_path):
+    run_quick(SCRIPT.parent / "env_paths.py", tmp_path, timeout=300)
+    report = json.loads((tmp_path / "env_paths_fetch_reach.json").read_text())
+    paths = {"double_to_float", "float32", "serial_2", "vector_2"}
+    assert set(report["ms_per_env_step"]) == set(report["ratios"]) == paths
+    assert all(len(rounds) == 2 for rounds in report["rounds"].values())
+    assert report["ratios"]["double_to_float"] == 1.0 and report["steps_per_cycle"] == 100
+    assert report["machine"]["cpu_model"] and report["env"] == "FetchReach-v4"
