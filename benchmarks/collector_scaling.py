@@ -8,7 +8,7 @@ Usage::
 
 Setups: ``local_1`` (``Collector``), ``local_2`` (``MultiSyncCollector``), ``parallel_env_2``
 (``Collector`` over ``ParallelEnv(2)``), ``local_1_batched`` and ``local_2_batched`` (each
-worker's episodes stepping together in one ``SerialEnv``: ``collector.batch_episodes=true``),
+worker's episodes stepping together in one vector env: ``collector.batch_episodes=true``),
 ``ray_1`` and ``ray_2`` (``RayCollector`` on a local instance, when Ray is installed). Then,
 in a second phase (a driver joins one Ray cluster at a time), ``ray_2nodes_2``: 2 workers
 spread over the 2 worker nodes of a ``ray.cluster_utils`` cluster on 127.0.0.1, timed beside a
@@ -45,7 +45,7 @@ from torchrl.envs.utils import ExplorationType  # noqa: E402
 
 FULL = dict(env="fetch_push", cycles=20, episodes_per_cycle=2)
 QUICK = dict(env="fetch_reach", cycles=2, episodes_per_cycle=2)
-BATCHED = "collector.batch_episodes=true"  # a worker's episodes step together in a SerialEnv
+BATCHED = "collector.batch_episodes=true"  # a worker's episodes step together in a vector env
 
 
 def config(
