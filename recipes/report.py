@@ -43,13 +43,18 @@ SETS = {
 
 def load_runs(
     env_dir: Path, epochs: int | None = None, evaluation: str = "test"
-) -> dict[str, list[dict]]:
-    """``{arm: [run]}``; a run holds its status, ``<evaluation>/success`` curve and per-epoch
-    wall times, over its first ``epochs`` epochs (all when ``None``). Runs that did not log
-    that set are left out (``left_out_runs`` names them)."""
+) -> tuple[dict[str, list[dict]], list[str]]:
+    """``({arm: [run]}, left_out)``; a run holds its status, ``<evaluation>/success`` curve and
+    per-epoch wall times, over its first ``epochs`` epochs (all when ``None``). ``left_out``
+    names (``arm/seedK (why)``) the runs with logs but none of that set, or none within the
+    compared epochs."""
     runs: dict[str, list[dict]] = {}
+    left_out: list[str] = []
     for seed_dir in sorted(env_dir.glob("*/seed*")):
+        name = f"{seed_dir.parent.name}/{seed_dir.name}"
         if not (seed_dir / "scalars" / evaluation / "success.csv").is_file():
+            if (seed_dir / "scalars").is_dir():
+                left_out.append(f"{name} (no {evaluation}/ logs)")
             continue
         steps, success = read_scalar(seed_dir, f"{evaluation}/success")
         wall_steps, wall = read_scalar(seed_dir, "time/wall")  # one row an epoch
@@ -61,7 +66,8 @@ def load_runs(
             wall_steps, wall = wall_steps[:epochs], wall[:epochs]
             kept = steps <= wall_steps[-1]
             steps, success = steps[kept], success[kept]
-        if not steps.size:  # no evaluation of this set within the compared epochs
+        if not steps.size:
+            left_out.append(f"{name} (no {evaluation} evaluation in its first {epochs} epochs)")
             continue
         run = {
             "seed": seed_dir.name,
@@ -80,17 +86,7 @@ def load_runs(
             at = run[key][0] <= steps[-1]  # within the compared epochs
             run[key] = (run[key][0][at], run[key][1][at])
         runs.setdefault(seed_dir.parent.name, []).append(run)
-    return runs
-
-
-def left_out_runs(env_dir: Path, evaluation: str) -> list[str]:
-    """``arm/seedK`` of the runs with logs but none of ``evaluation``'s."""
-    return [
-        f"{seed_dir.parent.name}/{seed_dir.name}"
-        for seed_dir in sorted(env_dir.glob("*/seed*"))
-        if (seed_dir / "scalars").is_dir()
-        and not (seed_dir / "scalars" / evaluation / "success.csv").is_file()
-    ]
+    return runs, left_out
 
 
 def _algo(seed_dir: Path) -> str:
@@ -138,10 +134,11 @@ def report_env(
     """The env's table (and, with ``budgets``, the rliable statistics of ``report_stats``),
     scored on the ``evaluation`` set (``SETS``); with ``out_dir``, also ``out_dir/<env>/``
     ``report.md``, ``curves.png`` (and ``stats.png``)."""
-    runs = load_runs(env_dir, epochs, evaluation)
-    if not runs:
-        return ""
+    runs, left_out = load_runs(env_dir, epochs, evaluation)
     last, what = SETS[evaluation]
+    left = f" Left out: {', '.join(left_out)}." if left_out else ""
+    if not runs:
+        return f"### {env_dir.name}\n\nNo run to score on {what}.{left}\n" if left_out else ""
     arms = [arm for arm in ARMS if arm in runs] + sorted(set(runs) - set(ARMS))
     common = min(run["steps"][-1] for arm in arms for run in runs[arm])  # equal env steps
     curves = {arm: mean_curve(runs[arm], min(r["steps"][-1] for r in runs[arm])) for arm in arms}
@@ -161,7 +158,7 @@ def report_env(
     lines = [
         f"### {env_dir.name}" + ("" if algos == ["ddpg"] else f" (algo={algos[0]})"),
         "",
-        f"Scored on {what}." + _left_out(env_dir, evaluation),
+        f"Scored on {what}.{left}",
         "",
         f"Equal env steps = {common:.0f}. Sample efficiency = env steps for HER to reach its "
         f"final success ({base_final:.3f}) / env steps for the arm to reach it"
@@ -220,11 +217,6 @@ def arm_cells(runs, curve, common, base, last_n: int) -> list[str]:
         f"{epoch_s / base_epoch:.2f}×",
         r,
     ]
-
-
-def _left_out(env_dir: Path, evaluation: str) -> str:
-    missing = left_out_runs(env_dir, evaluation)
-    return f" Left out, with no {evaluation}/ logs: {', '.join(missing)}." if missing else ""
 
 
 def stats_section(runs, budgets: list[float], env: str, out_dir: Path | None, last: int) -> str:

@@ -245,7 +245,7 @@ def test_report_scores_the_common_evaluation_set_on_request_and_names_runs_witho
 
     text = report("--set", "eval")
     assert "Scored on the common evaluation set (eval/success" in text
-    assert "Left out, with no eval/ logs: per/seed1." in text
+    assert "Left out: per/seed1 (no eval/ logs)." in text
     rows = {line.split(" | ")[0]: line.split(" | ") for line in text.splitlines()}
     assert "| HER+PER" not in rows
     assert rows["| HER+EBP"][2] == "0.700 ± 0.000 @ 10000"  # final: the last evaluation
@@ -257,3 +257,16 @@ def test_report_scores_the_common_evaluation_set_on_request_and_names_runs_witho
     assert "Scored on each run's own test episodes" in default and "HER+PER" in default
     rows = {line.split(" | ")[0]: line.split(" | ") for line in default.splitlines()}
     assert rows["| HER+EBP"][3] == "0.300 ± 0.000"  # last 5 epochs of test/success
+    early = report("--set", "eval", "--epochs", "4")  # before the first evaluation (epoch 5)
+    assert "### push\n\nNo run to score on the common evaluation set" in early
+    assert (
+        "Left out: ebp/seed1 (no eval evaluation in its first 4 epochs), per/seed1 (no eval/ "
+        "logs), uniform/seed1 (no eval evaluation in its first 4 epochs)." in early
+    )
+    (results / "push" / "ebp" / "seed1" / "scalars" / "eval" / "success.csv").write_text(
+        "3000,0.25\n5000,0.2\n10000,0.7\n"
+    )  # an evaluation at epoch 3 too: ebp is scored on it, uniform left out by name
+    early = report("--set", "eval", "--epochs", "4")
+    rows = {line.split(" | ")[0]: line.split(" | ") for line in early.splitlines()}
+    assert rows["| HER+EBP"][2] == "0.250 ± 0.000 @ 3000" and "| HER" not in rows
+    assert "Left out: per/seed1 (no eval/ logs), uniform/seed1 (no eval evaluation in its " in early
