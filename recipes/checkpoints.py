@@ -86,9 +86,11 @@ class Progress:
         """Counters, train success and the share of episodes that moved the object (logged as
         ``train/object_moved``) from ``[E·T]`` new frames."""
         done = episodes["next", "done"].reshape(-1)
+        count = int(done.sum())  # whole episodes: one done each
         self.env_steps += done.numel()
-        self.episodes += int(done.sum())
-        self.add(train_success=episode_success(episodes), object_moved=moved_share(episodes))
+        self.episodes += count
+        moved = moved_share(episodes, count)
+        self.add(train_success=episode_success(episodes), object_moved=moved)
 
 
 def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:

@@ -150,13 +150,13 @@ def episode_success(frames: TensorDictBase) -> torch.Tensor:
     return frames["next", "is_success"].reshape(-1)[done].double().mean()
 
 
-def moved_share(frames: TensorDictBase) -> torch.Tensor:
-    """The share of the whole episodes in ``[E·T]`` frames that moved their object by more than
-    1 cm (:func:`evaluation.object_moved`; a float64 tensor)."""
-    first = episode_starts(frames["next", "done"].reshape(-1))
-    episode = first.long().cumsum(0) - 1
+def moved_share(frames: TensorDictBase, episodes: int) -> torch.Tensor:
+    """The share of the ``episodes`` whole episodes in ``[E·T]`` frames (their count: the done
+    flags, which the caller has summed) that moved their object by more than 1 cm
+    (:func:`evaluation.object_moved`; a float64 tensor)."""
+    episode = episode_starts(frames["next", "done"].reshape(-1)).long().cumsum(0) - 1
     goals = [frames[key].reshape(episode.shape[0], -1) for key in AG_KEYS]
-    return object_moved(*goals, episode, int(first.sum())).double().mean()
+    return object_moved(*goals, episode, episodes).double().mean()
 
 
 def check_env(env: EnvBase, env_cfg: DictConfig, reward_fn: Callable) -> None:

@@ -20,6 +20,7 @@ from test_recipe import ROOT, TINY, checkpoint, compose, run, scalar
 sys.path.insert(0, str(ROOT / "recipes"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import bare_ddpg_her  # noqa: E402
+import checkpoints  # noqa: E402
 import evaluation  # noqa: E402
 import utils  # noqa: E402
 from learners import make_learner  # noqa: E402
@@ -57,10 +58,21 @@ def test_the_recipe_counts_moved_training_episodes_per_cycle():
     ag = torch.tensor([[0.0, 0, 0]] * 4 + [[0.02, 0, 0]] * 2)
     next_ag = torch.tensor([[0.0, 0, 0]] * 3 + [[0.02, 0, 0]] * 3)
     done = torch.tensor([False, False, True] * 2).unsqueeze(-1)
+    success = torch.tensor([0.0, 0, 1, 0, 1, 0]).unsqueeze(-1)  # at the last step: only the first
     frames = TensorDict(
-        {"achieved_goal": ag, ("next", "achieved_goal"): next_ag, ("next", "done"): done}, [6]
+        {
+            "achieved_goal": ag,
+            ("next", "achieved_goal"): next_ag,
+            ("next", "done"): done,
+            ("next", "is_success"): success,
+        },
+        [6],
     )
-    assert utils.moved_share(frames).item() == 0.5
+    assert utils.moved_share(frames, 2).item() == 0.5
+    progress = checkpoints.Progress()  # what the recipe logs: train/object_moved, train/success
+    progress.add_episodes(frames)
+    assert (progress.env_steps, progress.episodes) == (6, 2)
+    assert progress.means() == {"train_success": 0.5, "object_moved": 0.5}
 
 
 def test_the_fixed_seeds_are_one_list_for_every_run_and_bad_counts_are_refused():
