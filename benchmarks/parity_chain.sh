@@ -5,7 +5,11 @@
 # running this again (a new session) continues every run where it stopped; a run that holds its
 # lock (this script already running) is skipped. Logs: RUNS/<arm>/seedK/{scalars,summary.json}.
 #   nohup bash benchmarks/parity_chain.sh > ~/runs/parity/chain.log 2>&1 &
+#   nohup bash benchmarks/parity_chain.sh "bare:5" "bare_init_default:3" > ... &   # lanes given
 #   bash benchmarks/parity_chain.sh export results_parity/fetch_push   # copy logs to commit
+# Each argument is one lane: its ARM:SEED jobs, space-separated, run in turn; without arguments
+# the two default lanes below. Run the copy in ~/runs/parity, not this file: bash reads a
+# script as it runs, so editing a running one breaks it.
 set -u
 REPO=${REPO:-/work/main}  # the project's work tree (laid anew each session, at the same path)
 RUNS=${RUNS:-$HOME/runs/parity}
@@ -38,6 +42,10 @@ run() {  # run ARM SEED: one run to EPOCHS, resumed from its checkpoint if it ha
 }
 lane() { for job in "$@"; do run "${job%:*}" "${job#*:}"; done; }
 
-lane bare:1 bare:3 bare:5 bare_init_default:2 &
-lane bare:2 bare:4 bare_init_default:1 bare_init_default:3 &
+[ $# -gt 0 ] || set -- "bare:1 bare:3 bare:5 bare_init_default:2" \
+    "bare:2 bare:4 bare_init_default:1 bare_init_default:3"
+for jobs in "$@"; do
+    # shellcheck disable=SC2086  # one word per job
+    lane $jobs &
+done
 wait
