@@ -137,7 +137,13 @@ def test_data_that_holds_energy_is_returned_unchanged(rollout):
 def test_collector_interleaved_flat_and_done_only_batches_match_stream():
     env_id = "FetchPickAndPlace-v4"
     env = SerialEnv(2, [partial(make_env, env_id, seed) for seed in (0, 1)])
-    collector = Collector(env, policy=None, frames_per_batch=2 * 70, total_frames=2 * 70)
+    collector = Collector(
+        env,
+        policy=None,
+        frames_per_batch=2 * 70,
+        total_frames=2 * 70,
+        auto_register_policy_transforms=False,  # the env as built: no InitTracker added
+    )
     data = next(iter(collector))
     collector.shutdown()
     assert data.shape == (2, 70) and data["next", "done"].sum() == 2
@@ -159,7 +165,13 @@ def test_replay_buffer_write_time_transform_and_collector_postproc():
     raw_env = GymEnv(env_id)
     raw_env.set_seed(3)
     transform = TrajectoryEnergy(**energy_preset(env_id))
-    collector = Collector(raw_env, policy=None, frames_per_batch=100, total_frames=100)
+    collector = Collector(
+        raw_env,
+        policy=None,
+        frames_per_batch=100,
+        total_frames=100,
+        auto_register_policy_transforms=False,
+    )
     data = next(iter(collector))
     collector.shutdown()
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), transform=transform)
@@ -341,7 +353,9 @@ def test_runs_under_a_collector_with_a_policy():
         in_keys=["observation"],
         out_keys=["action"],
     )
-    collector = Collector(env, policy, frames_per_batch=60, total_frames=120)
+    collector = Collector(
+        env, policy, frames_per_batch=60, total_frames=120, auto_register_policy_transforms=False
+    )
     batches = list(collector)
     collector.shutdown()
     data = torch.cat(batches)
