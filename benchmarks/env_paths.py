@@ -2,18 +2,20 @@
 
 Usage::
 
-    python benchmarks/env_paths.py                    # FetchPush, 12 rounds of 4 cycles each
+    python benchmarks/env_paths.py                    # FetchPush, 24 rounds of 4 cycles each
     python benchmarks/env_paths.py --quick --out /tmp/e   # CI smoke size
 
 Every path is a TorchRL ``Collector`` of one cycle (2 whole episodes) with the recipe's DDPG
 exploration policy on the tensor path (``collector.tensor_policy=true``), seeded and reset as
 ``workers.collect`` does; the paths take turns, a round of ``--cycles`` cycles each, and the
-median round is reported:
+median round is reported, and the median and quartiles of each path's ratio to
+``double_to_float`` within a round:
 
 - ``double_to_float``: ``TransformedEnv(GymEnv(id), DoubleToFloat())``, the recipe's env
   before ``float32_observations``;
 - ``float32``: ``make_goal_env(id, stream_energy=False)``, the recipe's env now;
-- ``serial_2``: ``SerialEnv(2, make_goal_env)``, ``collector.batch_episodes=true`` before;
+- ``serial_2``: ``SerialEnv(2, make_goal_env)`` of today's float32 env (``batch_episodes=true``
+  was a ``SerialEnv`` of the ``DoubleToFloat`` env before);
 - ``vector_2``: ``make_goal_env(id, num_envs=2)``, ``collector.batch_episodes=true`` now.
 
 Speed is reported, never asserted. Details: ``docs/benchmarks.md`` (Campaign mode).
@@ -66,7 +68,7 @@ def env_makers(env_id: str) -> dict:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", default="fetch_push", help="recipe env preset")
-    parser.add_argument("--rounds", type=int, default=12)
+    parser.add_argument("--rounds", type=int, default=24)
     parser.add_argument("--cycles", type=int, default=4, help="cycles per path per round")
     parser.add_argument("--quick", action="store_true", help="FetchReach, 2 rounds of 1 cycle")
     parser.add_argument("--out", type=Path, help="folder for the JSON (default benchmarks/results)")
@@ -113,6 +115,11 @@ def main(argv=None) -> None:
     for collector in collectors.values():
         collector.shutdown()
     medians = {name: statistics.median(values) for name, values in rounds.items()}
+    reference = rounds["double_to_float"]  # each round times every path back to back
+    paired = {
+        name: sorted(v / ref for v, ref in zip(rounds[name], reference, strict=True))
+        for name in PATHS
+    }
     report = dict(
         machine=machine_info(),
         env=cfg.env.id,
@@ -121,12 +128,24 @@ def main(argv=None) -> None:
         ms_per_env_step=medians,
         rounds=rounds,
         ratios={name: medians[name] / medians["double_to_float"] for name in PATHS},
+        round_ratios={  # the ratio within each round: its median and quartiles
+            name: dict(
+                median=statistics.median(values),
+                q1=values[len(values) // 4],
+                q3=values[(3 * len(values)) // 4],
+            )
+            for name, values in paired.items()
+        },
     )
     out = output_dir(args.out, args.quick, "env_paths")
     out.mkdir(parents=True, exist_ok=True)
     (out / f"env_paths_{args.env}.json").write_text(json.dumps(report, indent=2) + "\n")
     for name in PATHS:
-        print(f"{name:>16}: {medians[name]:.3f} ms/env step, {report['ratios'][name]:.3f}x")
+        q = report["round_ratios"][name]
+        print(
+            f"{name:>16}: {medians[name]:.3f} ms/env step, {report['ratios'][name]:.3f}x "
+            f"(within rounds: median {q['median']:.3f}, quartiles {q['q1']:.3f}-{q['q3']:.3f})"
+        )
     print(f"\nwrote {out / f'env_paths_{args.env}.json'}")
 
 

@@ -4,8 +4,9 @@
 # side at nice 19 and one thread each. Every run checkpoints each epoch and resumes from it, so
 # running this again (a new session) continues every run where it stopped; a run that holds its
 # lock (this script already running) is skipped. Logs: RUNS/<arm>/seedK/{scalars,summary.json}.
-#   nohup bash benchmarks/parity_chain.sh > ~/runs/parity/chain.log 2>&1 &
-#   nohup bash benchmarks/parity_chain.sh "bare:5" "bare_init_default:3" > ... &   # lanes given
+#   mkdir -p ~/runs/parity && cp benchmarks/parity_chain.sh ~/runs/parity/chain.sh
+#   nohup bash ~/runs/parity/chain.sh > ~/runs/parity/chain.log 2>&1 &
+#   nohup bash ~/runs/parity/chain.sh "bare:5" "bare_init_default:3" > ~/runs/parity/chain.log 2>&1 &
 #   bash benchmarks/parity_chain.sh export results_parity/fetch_push   # copy logs to commit
 # Each argument is one lane: its ARM:SEED jobs, space-separated, run in turn; without arguments
 # the two default lanes below. Run the copy in ~/runs/parity, not this file: bash reads a
@@ -44,6 +45,15 @@ lane() { for job in "$@"; do run "${job%:*}" "${job#*:}"; done; }
 
 [ $# -gt 0 ] || set -- "bare:1 bare:3 bare:5 bare_init_default:2" \
     "bare:2 bare:4 bare_init_default:1 bare_init_default:3"
+set -f  # a lane's words are jobs, never file patterns
+for jobs in "$@"; do
+    for job in $jobs; do  # every job checked before any lane starts: a typo runs nothing
+        [[ $job =~ ^(bare|bare_init_default):[0-9]+$ ]] || {
+            echo "parity_chain.sh: job '$job': expected ARM:SEED, ARM bare or bare_init_default" >&2
+            exit 2
+        }
+    done
+done
 for jobs in "$@"; do
     # shellcheck disable=SC2086  # one word per job
     lane $jobs &

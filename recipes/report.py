@@ -67,7 +67,8 @@ def load_runs(
             kept = steps <= wall_steps[-1]
             steps, success = steps[kept], success[kept]
         if not steps.size:
-            left_out.append(f"{name} (no {evaluation} evaluation in its first {epochs} epochs)")
+            within = f"in its first {epochs} epochs" if epochs is not None else "logged"
+            left_out.append(f"{name} (no {evaluation} evaluation {within})")
             continue
         run = {
             "seed": seed_dir.name,

@@ -334,6 +334,8 @@ def test_env_paths_quick_times_every_path_and_writes_its_schema(tmp_path):
     report = json.loads((tmp_path / "env_paths_fetch_reach.json").read_text())
     paths = {"double_to_float", "float32", "serial_2", "vector_2"}
     assert set(report["ms_per_env_step"]) == set(report["ratios"]) == paths
+    assert set(report["round_ratios"]) == paths
+    assert report["round_ratios"]["double_to_float"] == dict(median=1.0, q1=1.0, q3=1.0)
     assert all(len(rounds) == 2 for rounds in report["rounds"].values())
     assert report["ratios"]["double_to_float"] == 1.0 and report["steps_per_cycle"] == 100
     assert report["machine"]["cpu_model"] and report["env"] == "FetchReach-v4"

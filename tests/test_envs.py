@@ -82,9 +82,30 @@ def test_the_cast_rounds_each_entry_to_nearest_and_types_the_space():
         assert np.array_equal(cast[key], torch.tensor(value).float().numpy())
 
 
-def test_a_space_that_is_not_a_dict_of_boxes_is_refused_by_name():
+def test_a_space_that_is_not_a_dict_of_boxes_is_refused_by_name(monkeypatch):
     with pytest.raises(TypeError, match="float32_observations: expected a Dict of Box"):
         float32_observations(gym.make("CartPole-v1"))
+    monkeypatch.setenv("MUJOCO_GL", "egl")  # set: other errors would get the GL hint
+    with pytest.raises(TypeError, match="float32_observations: expected a Dict of Box"):
+        make_goal_env("CartPole-v1")
+
+
+@pytest.mark.parametrize("seed, static_seed", [(None, False), (41, True), (41, False)])
+def test_a_vector_env_seeds_as_a_serial_env_does_with_no_seed_and_static_seeds(seed, static_seed):
+    """``set_seed(None)`` (unseeded: each env draws its own, the same seed comes back) and
+    ``static_seed=True`` (every env gets ``seed``, ``seed`` comes back) as ``SerialEnv``."""
+    ours = make_goal_env("FetchReach-v4", stream_energy=False, num_envs=2)
+    theirs = SerialEnv(2, functools.partial(make_goal_env, "FetchReach-v4", stream_energy=False))
+    returned = ours.set_seed(seed, static_seed=static_seed)
+    assert returned == theirs.set_seed(seed, static_seed=static_seed)
+    goals = [env.reset()["desired_goal"] for env in (ours, theirs)]
+    if seed is None:
+        assert returned is None and not torch.equal(goals[0][0], goals[0][1])
+    else:
+        assert torch.equal(goals[0], goals[1])
+        assert torch.equal(goals[0][0], goals[0][1]) is static_seed  # one seed: one goal twice
+        assert (returned == seed) is static_seed
+    theirs.close()
 
 
 @pytest.mark.parametrize("stream_energy", [False, True])
@@ -106,7 +127,8 @@ def test_a_vector_env_gives_what_a_serial_env_of_the_same_envs_gives(stream_ener
     goals = a["desired_goal"][:, 0]
     assert len({tuple(goal.tolist()) for goal in goals}) == 3  # three different episodes
     assert a["next", "done"][:, 49].all() and not a["next", "done"][:, :49].any()
-    for spec in ("full_observation_spec", "full_done_spec", "full_reward_spec"):
+    specs = ("full_observation_spec", "full_done_spec", "full_reward_spec", "full_action_spec")
+    for spec in (*specs, "full_state_spec"):
         mine, serial = getattr(ours, spec), getattr(theirs, spec)  # SerialEnv's says cpu
         assert set(mine.keys(True, True)) == set(serial.keys(True, True))
         assert all(mine[key] == serial[key] for key in serial.keys(True, True)), spec

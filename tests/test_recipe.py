@@ -10,6 +10,7 @@ import csv
 import importlib.util
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -336,6 +337,22 @@ def test_resume_refuses_bad_paths_and_configs(tmp_path):
     with pytest.raises(FileExistsError, match="already holds a checkpoint"):
         checkpoints.prepare_run_dir(compose("env=fetch_reach", "epochs=1", f"run_dir={run_dir}"))
     assert not list(run_dir.glob("*.tmp"))
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("env.horizon=40", "FetchReach-v4 has episodes of 50 steps but env.horizon=40"),
+        ("env.energy.dt=0.05", "FetchReach-v4 has dt=0.04"),
+        ("env.goal_dim=7", "FetchReach-v4 has 3-dim goals but the preset expects env.goal_dim=7"),
+    ],
+)
+def test_check_env_reads_the_horizon_dt_and_goal_size_off_the_live_env(override, message):
+    cfg = compose("env=fetch_reach", override)
+    env = utils.make_env(cfg.env)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        utils.check_env(env, cfg.env, utils.make_reward_fn(cfg.env))
+    env.close()
 
 
 @pytest.mark.parametrize(

@@ -171,7 +171,7 @@ def reset_goals(env_id: str, seed: int, envs: int) -> set[tuple[float, ...]]:
 
 def test_a_batched_worker_seeds_each_of_its_envs_along_the_set_seed_chain():
     """One in-process worker, ``collector.batch_episodes=true``: its two episodes step together
-    in a SerialEnv, and each is the first episode of an env seeded along ``set_seed(31)``'s
+    in one vector env, and each is the first episode of an env seeded along ``set_seed(31)``'s
     chain, the goals fresh envs seeded that way draw."""
     cfg = compose("env=fetch_reach", "collector.batch_episodes=true")
     batch = one_batch(cfg, deterministic=True, seed=31)

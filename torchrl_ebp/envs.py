@@ -136,6 +136,8 @@ def _gym_wrapper(env_id: str, num_envs: int) -> GymWrapper:
         ) from err
     except gymnasium.error.Error as err:
         raise UnknownEnvError(f"env_id={env_id!r}: {err}") from err
+    except TypeError:  # float32_observations: not a goal task's Dict of Box observations
+        raise
     except Exception as err:
         gl = os.environ.get("MUJOCO_GL")
         if gl is not None or "GL" in str(err):
@@ -148,7 +150,7 @@ def _gym_wrapper(env_id: str, num_envs: int) -> GymWrapper:
 def _float32_env(env_id: str):
     import gymnasium
 
-    return float32_observations(gymnasium.make(env_id))
+    return float32_observations(gymnasium.make(env_id, disable_env_checker=True))  # as GymEnv
 
 
 def float32_observations(env):
