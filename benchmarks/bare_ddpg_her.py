@@ -215,10 +215,15 @@ class BareDDPGHER:
             self.tests += 1
         return out
 
+    def reward(self, achieved_goal: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """``[..., 1]``: 0 within ``threshold`` of the goal, else −1 (the recipe's
+        ``fetch_reward``): the relabeled batches' rewards and the at-reset test."""
+        return -((achieved_goal - goal).norm(dim=-1, keepdim=True) > self.threshold).float()
+
     def solved(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> torch.Tensor:
         """``[n]`` float: reward 0 (within the threshold), as the recipe's ``reward_fn == 0``."""
-        distance = np.linalg.norm(np.asarray(achieved_goal) - desired_goal, axis=-1)
-        return torch.as_tensor(distance <= self.threshold, dtype=torch.float32).reshape(-1)
+        goals = (torch.as_tensor(np.asarray(goal)) for goal in (achieved_goal, desired_goal))
+        return (self.reward(*goals) == 0).float().reshape(-1)
 
     def object_moved(self, ag: torch.Tensor) -> torch.Tensor:
         """``[n]`` bool of episodes ``ag`` ``[n, T+1, G]``: the recipe's ``train/object_moved``."""
@@ -267,7 +272,7 @@ class BareDDPGHER:
         future = t + 1 + (torch.rand(batch_size) * (self.T - t)).long()
         goal = torch.where(her.unsqueeze(-1), ag[ep, future], g[ep, t])
         ag_next = ag[ep, t + 1]
-        reward = -((ag_next - goal).norm(dim=-1, keepdim=True) > self.threshold).float()
+        reward = self.reward(ag_next, goal)
         return {"o": obs[ep, t], "o2": obs[ep, t + 1], "g": goal, "u": u[ep, t], "r": reward}
 
     def sample(self) -> dict:
