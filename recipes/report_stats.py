@@ -19,7 +19,13 @@ LAST = 5  # evaluations averaged into a score
 LEVELS = (0.5, 0.9)
 REPS = 2000  # bootstrap resamples
 # the arms of recipes/experiments.py, and benchmarks/bare_ddpg_her.py run as a learner
-LABELS = {"uniform": "HER", "ebp": "HER+EBP", "per": "HER+PER", "bare": "bare PyTorch DDPG+HER"}
+LABELS = {
+    "uniform": "HER",
+    "ebp": "HER+EBP",
+    "per": "HER+PER",
+    "bare": "bare PyTorch DDPG+HER",
+    "bare_init_default": "bare PyTorch DDPG+HER, PyTorch's default init",
+}
 
 
 def score_matrix(runs: list[dict], grid: np.ndarray, last: int = LAST) -> np.ndarray:
