@@ -35,18 +35,27 @@ class Rescale(nn.Module):
         return x / self.scale
 
 
+INITS = ("xavier", "default")
+
+
 def make_mlp(in_features: int, out_features: int, cfg: DictConfig) -> MLP:
-    """ReLU MLP with Glorot-uniform weights and zero biases (TF's dense layers in the baselines)."""
+    """ReLU MLP; ``network.init=xavier``: Glorot-uniform weights and zero biases, every layer
+    (TF's dense layers in the baselines); ``default``: PyTorch's ``nn.Linear`` init, as the
+    public PyTorch ports keep (weights about 1.7× smaller, small random biases)."""
+    init = cfg.network.get("init", "xavier")
+    if init not in INITS:
+        raise ValueError(f"network.init={init!r}: expected one of {', '.join(INITS)}.")
     mlp = MLP(
         in_features=in_features,
         out_features=out_features,
         num_cells=list(cfg.network.hidden),
         activation_class=nn.ReLU,
     )
-    for layer in mlp.modules():
-        if isinstance(layer, nn.Linear):
-            nn.init.xavier_uniform_(layer.weight)
-            nn.init.zeros_(layer.bias)
+    if init == "xavier":
+        for layer in mlp.modules():
+            if isinstance(layer, nn.Linear):
+                nn.init.xavier_uniform_(layer.weight)
+                nn.init.zeros_(layer.bias)
     return mlp
 
 

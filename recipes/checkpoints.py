@@ -161,6 +161,7 @@ ADDED_KEYS = {
     ("compile",): False,
     ("compile_mode",): "default",
     ("precision",): "fp32",
+    ("network", "init"): "xavier",
 }
 
 

@@ -271,18 +271,19 @@ def test_resume_refuses_a_checkpoint_of_the_whole_buffer_format(tmp_path):
         (("collector", "batch_episodes"), True),
         (("collector", "split_cycle"), True),
         (("precision",), "bf16"),
+        (("network", "init"), "default"),
     ],
 )
 def test_resume_takes_a_checkpoint_saved_before_a_key_was_added(tmp_path, path, changed):
-    """``collector.batch_episodes``, ``collector.split_cycle`` and ``precision`` came after runs
-    were saved: a checkpoint without one resumes (it meant today's default), one of a run that
-    set another value still does not resume with the default."""
+    """``collector.batch_episodes``, ``collector.split_cycle``, ``precision`` and ``network.init``
+    came after runs were saved: a checkpoint without one resumes (it meant today's default), one
+    of a run that set another value still does not resume with the default."""
     from omegaconf import OmegaConf
 
     run_dir = tmp_path / "old"
     run_dir.mkdir()
     saved = OmegaConf.to_container(compose("env=fetch_reach", "epochs=1"), resolve=True)
-    parent = saved["collector"] if len(path) == 2 else saved
+    parent = saved[path[0]] if len(path) == 2 else saved
     del parent[path[-1]]
     torch.save({"config": saved, "progress": {"epoch": 1}}, run_dir / "checkpoint.pt")
     resume = compose("env=fetch_reach", f"resume={run_dir}", "epochs=2")
@@ -857,3 +858,26 @@ def test_a_critic_reading_anothers_normalisers_is_refused_by_the_ddpg_loss():
     env.close()
     with pytest.raises(ValueError, match=r"outside its parameters and buffers.*own_stats=True"):
         recipe_losses.make_loss(cfg, actor, critic, 1.0)
+
+
+@pytest.mark.parametrize("init", ["xavier", "default"])
+def test_network_init_is_glorot_with_zero_biases_or_pytorchs_own(init):
+    """The actor's first layer (FetchPush: 25 + 3 inputs, 256 outputs): Glorot-uniform in
+    ±sqrt(6 / (28 + 256)) = ±0.1453 with zero biases, or nn.Linear's ±1 / sqrt(28) = ±0.1890 for
+    weights and biases alike; the other layers and the critic likewise."""
+    cfg = compose("env=fetch_push", f"network.init={init}")
+    torch.manual_seed(0)
+    mlp = recipe_agent.make_mlp(28, 4, cfg)
+    first = next(m for m in mlp.modules() if isinstance(m, torch.nn.Linear))
+    bound = 0.1453 if init == "xavier" else 0.1890
+    weight = first.weight.abs().max().item()
+    assert 0.99 * bound < weight <= bound + 1e-4  # 7 168 draws reach the bound's last percent
+    biases = torch.cat([m.bias for m in mlp.modules() if isinstance(m, torch.nn.Linear)])
+    assert (biases.abs().max().item() == 0) is (init == "xavier")
+    if init == "default":
+        assert 0.95 * 0.1890 < first.bias.abs().max().item() <= 0.1890 + 1e-4
+
+
+def test_a_bad_network_init_is_refused_by_name():
+    with pytest.raises(ValueError, match="network.init='glorot': expected one of xavier, default"):
+        recipe_agent.make_mlp(28, 4, compose("env=fetch_push", "network.init=glorot"))

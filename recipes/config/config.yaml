@@ -61,6 +61,8 @@ her:
 
 network:
   hidden: [256, 256, 256] # ReLU MLPs, actor and critic
+  init: xavier            # xavier: Glorot-uniform weights, zero biases (the baselines' TF layers);
+                          # default: PyTorch's nn.Linear init (the public PyTorch ports')
 
 optim:
   actor_lr: 1.0e-3
