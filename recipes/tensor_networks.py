@@ -101,8 +101,7 @@ def tanh_normal_rsample_and_log_prob(loc, scale, bounds=None):
     log_normal = -((u - loc) ** 2) / (2 * scale**2) - scale.log() - math.log(math.sqrt(2 * math.pi))
     log_det = 2.0 * (math.log(2.0) - u - softplus(-2.0 * u))  # TanhTransform's
     if bounds is not None:
-        low, high = bounds
-        log_det = log_det + torch.abs((high - low) / 2).log().expand(u.shape)
+        log_det = log_det + torch.abs(affine_of(bounds)[1]).log().expand(u.shape)
     return action, log_normal.sum(-1) - log_det.sum(-1)
 
 
@@ -119,8 +118,15 @@ def tanh_squash(u, bounds=None):
     action = safetanh_noeps(u)
     if bounds is None:
         return action
+    mid, half = affine_of(bounds)
+    return mid + half * action
+
+
+def affine_of(bounds: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(mid, half) = ((high + low) / 2, (high - low) / 2)`` of ``bounds = (low, high)``: the
+    ``AffineTransform`` of a ``TanhNormal`` with bounds, as it computes them."""
     low, high = bounds
-    return (high + low) / 2 + (high - low) / 2 * action
+    return (high + low) / 2, (high - low) / 2
 
 
 class TensorGaussianActor:
