@@ -1,7 +1,7 @@
 """Curves and tables of the HER / HER+EBP / HER+PER comparison, from the committed logs alone.
 
     python recipes/report.py [results] [-o results] [--epochs 30 | --epochs ENV=N ...]
-        [--stats [ENV=B1,B2 ...]] [--set test|eval]
+        [--stats [ENV=B1,B2 ...]] [--set test|eval] [--baseline ARM]
 
 Reads ``results/<env>/<arm>/seed<k>/`` (written by ``recipes/experiments.py``), prints the
 tables and, with ``-o DIR``, writes per env ``DIR/<env>/curves.png`` (test success against env
@@ -11,6 +11,8 @@ time per epoch (the paper's Table 2) and the energy–TD-error correlation. Ever
 is in the means; partial or crashed runs are marked. ``--epochs N`` (or ``ENV=N ...`` per env)
 compares every run over its first N epochs. ``--set eval`` scores the common evaluation set
 (``eval/success``, the same seeded resets for every run) instead of each run's test episodes.
+``--baseline ARM`` compares every arm with ARM instead of HER (``uniform``): the sample
+efficiency, the epoch time and P(arm > ARM), e.g. ``--baseline bare`` for the bare loop's init arm.
 
 Details (how each table is computed): docs/recipe.md (Experiments and report).
 """
@@ -131,15 +133,24 @@ def report_env(
     epochs: int | None = None,
     budgets: list[float] | None = None,
     evaluation: str = "test",
+    baseline: str | None = None,
 ) -> str:
     """The env's table (and, with ``budgets``, the rliable statistics of ``report_stats``),
-    scored on the ``evaluation`` set (``SETS``); with ``out_dir``, also ``out_dir/<env>/``
-    ``report.md``, ``curves.png`` (and ``stats.png``)."""
+    scored on the ``evaluation`` set (``SETS``), every arm against ``baseline`` (HER,
+    ``uniform``, when None; an arm named but without runs here is refused); with ``out_dir``,
+    also ``out_dir/<env>/`` ``report.md``, ``curves.png`` (and ``stats.png``)."""
     runs, left_out = load_runs(env_dir, epochs, evaluation)
     last, what = SETS[evaluation]
     left = f" Left out: {', '.join(left_out)}." if left_out else ""
     if not runs:
         return f"### {env_dir.name}\n\nNo run to score on {what}.{left}\n" if left_out else ""
+    if baseline is not None and baseline not in runs:
+        raise SystemExit(
+            f"--baseline {baseline}: {env_dir} has no run of that arm to score on {what} "
+            f"(its arms: {', '.join(sorted(runs))}); name one of them."
+        )
+    baseline = baseline or "uniform"
+    base_name = LABELS.get(baseline, baseline)
     arms = [arm for arm in ARMS if arm in runs] + sorted(set(runs) - set(ARMS))
     common = min(run["steps"][-1] for arm in arms for run in runs[arm])  # equal env steps
     curves = {arm: mean_curve(runs[arm], min(r["steps"][-1] for r in runs[arm])) for arm in arms}
@@ -147,10 +158,10 @@ def report_env(
     if out_dir is not None:
         (out_dir / env_dir.name).mkdir(parents=True, exist_ok=True)
         plot_curves(curves, runs, env_dir.name, out_dir / env_dir.name / "curves.png")
-    base = curves.get("uniform")
+    base = curves.get(baseline)
     base_final = base[1][-1] if base is not None else float("nan")
     base_steps = steps_to_reach(base[0], base[1], base_final) if base is not None else float("nan")
-    base_epoch = np.mean([np.median(r["epoch_s"]) for r in runs["uniform"]]) if base else np.nan
+    base_epoch = np.mean([np.median(r["epoch_s"]) for r in runs[baseline]]) if base else np.nan
     algos = sorted({run["algo"] for arm in arms for run in runs[arm]})
     if len(algos) > 1:
         raise SystemExit(
@@ -161,13 +172,13 @@ def report_env(
         "",
         f"Scored on {what}.{left}",
         "",
-        f"Equal env steps = {common:.0f}. Sample efficiency = env steps for HER to reach its "
-        f"final success ({base_final:.3f}) / env steps for the arm to reach it"
+        f"Equal env steps = {common:.0f}. Sample efficiency = env steps for {base_name} to reach "
+        f"its final success ({base_final:.3f}) / env steps for the arm to reach it"
         + (" (undefined while that is 0)." if not base_final > 0 else "."),
         "",
         f"| arm | seeds (status) | final success | success, last {last} evaluations | "
         f"starting solved, last {last} | best success | success @ equal steps | "
-        "sample efficiency vs HER | s / epoch | epoch time vs HER | energy-TD r |",
+        f"sample efficiency vs {base_name} | s / epoch | epoch time vs {base_name} | energy-TD r |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for arm in arms:
@@ -177,7 +188,7 @@ def report_env(
         lines.append("| " + " | ".join([LABELS.get(arm, arm), *cells]) + " |")
     text = "\n".join(lines) + "\n"
     if budgets is not None:
-        text += stats_section(runs, budgets, env_dir.name, out_dir, last)
+        text += stats_section(runs, budgets, env_dir.name, out_dir, last, baseline)
     if out_dir is not None:
         (out_dir / env_dir.name / "report.md").write_text(text)
     return text
@@ -185,7 +196,7 @@ def report_env(
 
 def arm_cells(runs, curve, common, base, last_n: int) -> list[str]:
     """The table's cells of one arm (its ``runs`` and mean ``curve``), after its label;
-    ``base``: HER's final success, its steps to reach it and its s/epoch."""
+    ``base``: the baseline's (HER's) final success, its steps to reach it and its s/epoch."""
     grid, mean, std = curve
     base_final, base_steps, base_epoch = base
     best = np.mean([run["success"].max() for run in runs])
@@ -220,14 +231,17 @@ def arm_cells(runs, curve, common, base, last_n: int) -> list[str]:
     ]
 
 
-def stats_section(runs, budgets: list[float], env: str, out_dir: Path | None, last: int) -> str:
-    """The rliable statistics at ``budgets`` env steps (``report_stats``), and its plot."""
+def stats_section(
+    runs, budgets: list[float], env: str, out_dir: Path | None, last: int, baseline: str
+) -> str:
+    """The rliable statistics at ``budgets`` env steps (``report_stats``), every arm against
+    ``baseline``, and its plot."""
     import report_stats
 
     kept, left_out = report_stats.runs_reaching(runs, max(budgets)) if budgets else (runs, [])
     n_runs = sum(len(arm_runs) for arm_runs in kept.values())
     print(f"{env}: bootstrapping {len(kept)} arms, {n_runs} runs ...", file=sys.stderr, flush=True)
-    stats = report_stats.arm_stats(kept, budgets, last=last)
+    stats = report_stats.arm_stats(kept, budgets, last=last, baseline=baseline)
     text = "\n" + report_stats.stats_markdown(stats, env)
     if left_out:
         text += f"\nLeft out of these statistics, short of {max(budgets):.0f} env steps: "
@@ -272,6 +286,13 @@ def main() -> None:
         help="score the runs' own test episodes (test/success, the default) or the common "
         "evaluation set (eval/success: the same seeded resets for every run)",
     )
+    parser.add_argument(
+        "--baseline",
+        default=None,
+        metavar="ARM",
+        help="the arm every other is compared with (sample efficiency, epoch time, P(arm > "
+        "ARM)): uniform (HER) unless told, e.g. bare for the bare loop's init arm",
+    )
     args = parser.parse_args()
     out = args.out
     env_dirs = sorted(p for p in args.results.iterdir() if p.is_dir())
@@ -284,7 +305,11 @@ def main() -> None:
         budgets[env] = [float(v) for v in values.split(",")]
     for env_dir in env_dirs:
         stats = budgets.get(env_dir.name, []) if args.stats is not None else None
-        print(report_env(env_dir, out, epochs.get(env_dir.name), stats, args.evaluation))
+        print(
+            report_env(
+                env_dir, out, epochs.get(env_dir.name), stats, args.evaluation, args.baseline
+            )
+        )
     if out is None:
         print(
             "(printed only: -o DIR writes report.md and the plots under DIR/<env>/)",

@@ -3,10 +3,10 @@
 The score of a run at a budget of B env steps is its mean test success over its last 5 test
 evaluations at or before B (10 episodes each: one evaluation is too noisy to rank runs by).
 Per budget: the IQM over runs with its 95 % stratified-bootstrap CI, and the probability of
-improvement P(arm > HER) with its CI; per level (0.5, 0.9): the env steps the arm's IQM curve
-needs to first reach it, with a bootstrap CI over runs ("not reached by N" where it does not).
-It also draws the IQM curves with their CI bands and the performance profiles at the largest
-budget.
+improvement P(arm > HER) with its CI (or P(arm > another arm): ``report.py --baseline``); per
+level (0.5, 0.9): the env steps the arm's IQM curve needs to first reach it, with a bootstrap
+CI over runs ("not reached by N" where it does not). It also draws the IQM curves with their
+CI bands and the performance profiles at the largest budget.
 """
 
 from __future__ import annotations
@@ -92,9 +92,11 @@ def arm_stats(
     seed: int = 0,
     reps: int = REPS,
     last: int = LAST,
+    baseline: str = "uniform",
 ) -> dict:
     """``{arm: {"iqm": {budget: (point, low, high)}, "reach": {level: (point, low, high)},
-    "p_improve": {budget: (point, low, high)}}}`` (P(arm > HER) for every arm but HER)."""
+    "p_improve": {budget: (point, low, high)}}}``: P(arm > ``baseline``) for every arm but the
+    ``baseline`` arm (HER unless told), none where it has no runs."""
     from rliable import library as rly
 
     common = min(run["steps"][-1] for arm_runs in runs.values() for run in arm_runs)
@@ -118,18 +120,18 @@ def arm_stats(
         r_point, r_ci = rly.get_interval_estimates(curves, reach, reps=reps)
         for arm in runs:
             out[arm]["reach"][level] = (r_point[arm][0], r_ci[arm][0][0], r_ci[arm][1][0])
-    if "uniform" in runs:
-        for arm in (a for a in runs if a != "uniform"):
+    if baseline in runs:
+        for arm in (a for a in runs if a != baseline):
             for k, budget in enumerate(budgets):
-                pair = {f"{arm},uniform": (at[arm][..., k], at["uniform"][..., k])}
+                key = f"{arm},{baseline}"
+                pair = {key: (at[arm][..., k], at[baseline][..., k])}
                 p_point, p_ci = rly.get_interval_estimates(
                     pair, probability_of_improvement, reps=reps
                 )
-                key = f"{arm},uniform"
                 p_lo, p_hi = np.ravel(p_ci[key])
                 out[arm]["p_improve"][budget] = (float(np.ravel(p_point[key])[0]), p_lo, p_hi)
     out["_grid"], out["_curves"], out["_budgets"], out["_reps"] = grid, curves, budgets, reps
-    out["_last"] = last
+    out["_last"], out["_baseline"] = last, baseline
     return out
 
 
@@ -138,8 +140,9 @@ def _fmt(value: float, last: float) -> str:
 
 
 def _ratio(her: float, arm: float, grid: np.ndarray) -> str:
-    """HER's steps / the arm's steps to a level: ``> x`` where HER never reached it (its steps
-    are at least the last budget), undefined where the arm did not."""
+    """The baseline's (HER's) steps / the arm's steps to a level: ``> x`` where the baseline
+    never reached it (its steps are at least the last budget), undefined where the arm did
+    not."""
     last = float(grid[-1])
     if arm > last:
         return "undefined (arm not reached)"
@@ -175,11 +178,13 @@ def stats_markdown(stats: dict, env: str) -> str:
             + " | ".join(cells)
             + " |"
         )
-    if "uniform" in arms and len(arms) > 1:
-        lines += ["", f"Sample efficiency, steps of HER / steps of the arm to IQM {LEVELS}: "]
-        for arm in (a for a in arms if a != "uniform"):
+    base = stats["_baseline"]
+    name = LABELS.get(base, base)
+    if base in arms and len(arms) > 1:
+        lines += ["", f"Sample efficiency, steps of {name} / steps of the arm to IQM {LEVELS}: "]
+        for arm in (a for a in arms if a != base):
             ratios = [
-                _ratio(stats["uniform"]["reach"][lv][0], stats[arm]["reach"][lv][0], grid)
+                _ratio(stats[base]["reach"][lv][0], stats[arm]["reach"][lv][0], grid)
                 for lv in LEVELS
             ]
             lines[-1] += f"{LABELS.get(arm, arm)} {' and '.join(ratios)}; "
@@ -188,7 +193,7 @@ def stats_markdown(stats: dict, env: str) -> str:
     if improve:
         lines += [
             "",
-            "| P(arm > HER) | " + " | ".join(f"@ {b:.0f}" for b in budgets) + " |",
+            f"| P(arm > {name}) | " + " | ".join(f"@ {b:.0f}" for b in budgets) + " |",
             "|---|" + "---|" * len(budgets),
         ]
         for arm in improve:

@@ -270,3 +270,32 @@ def test_report_scores_the_common_evaluation_set_on_request_and_names_runs_witho
     rows = {line.split(" | ")[0]: line.split(" | ") for line in early.splitlines()}
     assert rows["| HER+EBP"][2] == "0.250 ± 0.000 @ 3000" and "| HER" not in rows
     assert "Left out: per/seed1 (no eval/ logs), uniform/seed1 (no eval evaluation in its " in early
+
+
+def test_report_compares_every_arm_with_the_baseline_arm_on_request(tmp_path):
+    """``--baseline bare``: the sample efficiency is the steps the bare arm needs to reach its
+    own final success (0.5, first at 2000) over each arm's (EBP 1000: 2.00×; HER 3000: 0.67×),
+    named in the text and the header; an arm the env has no runs of is refused by name."""
+    results = tmp_path / "results"
+    fake_run(results, "uniform", 1, [0.0, 0.0, 0.5])
+    fake_run(results, "bare", 1, [0.0, 0.5, 0.5])
+    fake_run(results, "ebp", 1, [0.5, 1.0, 1.0])
+
+    def report(*args):
+        command = [sys.executable, "recipes/report.py", str(results), *args]
+        return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+    out = report("--baseline", "bare")
+    assert out.returncode == 0, out.stderr
+    assert "env steps for bare PyTorch DDPG+HER to reach its final success (0.500)" in out.stdout
+    assert "| sample efficiency vs bare PyTorch DDPG+HER | s / epoch |" in out.stdout
+    rows = {line.split(" | ")[0]: line.split(" | ") for line in out.stdout.splitlines()}
+    assert rows["| bare PyTorch DDPG+HER"][7] == "1.00×"
+    assert rows["| HER+EBP"][7] == "2.00×" and rows["| HER"][7] == "0.67×"
+    default = {line.split(" | ")[0]: line.split(" | ") for line in report().stdout.splitlines()}
+    assert default["| HER+EBP"][7] == "3.00×" and default["| bare PyTorch DDPG+HER"][7] == "1.50×"
+    refused = report("--baseline", "per")
+    assert refused.returncode != 0
+    assert (
+        "--baseline per: " in refused.stderr and "(its arms: bare, ebp, uniform)" in refused.stderr
+    )

@@ -48,6 +48,27 @@ def test_iqm_probability_of_improvement_and_steps_to_level():
     assert "0.75 [" in text
 
 
+def test_probability_of_improvement_against_another_baseline_arm():
+    """``baseline="bare"``: P(arm > bare) over every pair of runs at 10000 steps. Bare runs at
+    0.2 and 0.6; EBP at 0.4 and 0.7 wins 3 of the 4 pairs (0.4 < 0.6): 0.75; HER at 0.5 twice
+    wins 2 of 4: 0.5. The bare arm itself has none; the table names it as the baseline."""
+    runs = {
+        "uniform": [flat(0.5), flat(0.5)],
+        "bare": [flat(0.2), flat(0.6)],
+        "ebp": [flat(0.4), flat(0.7)],
+    }
+    stats = report_stats.arm_stats(runs, [10000.0], reps=200, baseline="bare")
+    assert stats["ebp"]["p_improve"][10000.0][0] == pytest.approx(0.75)
+    assert stats["uniform"]["p_improve"][10000.0][0] == pytest.approx(0.5)
+    assert stats["bare"]["p_improve"] == {}
+    text = report_stats.stats_markdown(stats, "toy")
+    assert "| P(arm > bare PyTorch DDPG+HER) | @ 10000 |" in text
+    assert "| HER+EBP | 0.75 [" in text and "| HER | 0.50 [" in text
+    assert "steps of bare PyTorch DDPG+HER / steps of the arm" in text
+    without = report_stats.arm_stats({"ebp": runs["ebp"]}, [10000.0], reps=200, baseline="bare")
+    assert without["ebp"]["p_improve"] == {}  # no baseline runs: no comparison
+
+
 def test_budgets_past_the_runs_fall_back_to_the_last_common_step(tmp_path):
     runs = {"uniform": [flat(0.1), flat(0.3)], "ebp": [flat(0.5), flat(0.7)]}
     stats = report_stats.arm_stats(runs, [50_000.0], reps=200)
