@@ -136,12 +136,13 @@ def train_cycle(
     t1 = time.perf_counter()
 
     # 2. gradient updates on relabeled batches (the algo's rule: learners.py)
+    per = cfg.sampler.name == "per"  # read once: cfg.sampler.name costs ~20 us (OmegaConf)
     for _ in range(updates_per_cycle(cfg)):
-        if cfg.sampler.name == "per":
+        if per:
             rb.sampler.beta = per_beta(cfg, progress.updates, progress.anneal_updates)
         batch = rb.sample()  # [batch_size], relabeled, on the buffer's device (CPU)
         metrics, abs_td_error = learner.update(batch.to(device), progress.updates)
-        if cfg.sampler.name == "per":  # new priorities |delta|
+        if per:  # new priorities |delta|
             rb.update_priority(batch["index"], abs_td_error.cpu())
         progress.updates += 1
         progress.add(**metrics)
