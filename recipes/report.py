@@ -145,10 +145,7 @@ def report_env(
     if not runs:
         return f"### {env_dir.name}\n\nNo run to score on {what}.{left}\n" if left_out else ""
     if baseline is not None and baseline not in runs:
-        raise SystemExit(
-            f"--baseline {baseline}: {env_dir} has no run of that arm to score on {what} "
-            f"(its arms: {', '.join(sorted(runs))}); name one of them."
-        )
+        raise SystemExit(missing_baseline(env_dir, baseline, runs, left_out, what))
     baseline = baseline or "uniform"
     base_name = LABELS.get(baseline, baseline)
     arms = [arm for arm in ARMS if arm in runs] + sorted(set(runs) - set(ARMS))
@@ -192,6 +189,17 @@ def report_env(
     if out_dir is not None:
         (out_dir / env_dir.name / "report.md").write_text(text)
     return text
+
+
+def missing_baseline(env_dir: Path, baseline: str, runs: dict, left_out: list, what: str) -> str:
+    """Why ``--baseline`` cannot be used for ``env_dir``: no scored run of that arm (its runs
+    left out, named, where it has some), and the arms it has."""
+    gone = [name for name in left_out if name.startswith(f"{baseline}/")]
+    why = f" (left out: {', '.join(gone)})" if gone else ""
+    return (
+        f"--baseline {baseline}: {env_dir} has no run of that arm to score on {what}{why}; "
+        f"its arms: {', '.join(sorted(runs))}. Name one of them, or report that env apart."
+    )
 
 
 def arm_cells(runs, curve, common, base, last_n: int) -> list[str]:
@@ -243,6 +251,12 @@ def stats_section(
     print(f"{env}: bootstrapping {len(kept)} arms, {n_runs} runs ...", file=sys.stderr, flush=True)
     stats = report_stats.arm_stats(kept, budgets, last=last, baseline=baseline)
     text = "\n" + report_stats.stats_markdown(stats, env)
+    if baseline in runs and baseline not in kept:
+        name = report_stats.LABELS.get(baseline, baseline)
+        text += (
+            f"\nNo P(arm > {name}) and no sample efficiency against it: every {name} run is "
+            f"short of {max(budgets):.0f} env steps.\n"
+        )
     if left_out:
         text += f"\nLeft out of these statistics, short of {max(budgets):.0f} env steps: "
         text += ", ".join(left_out) + ".\n"
@@ -303,6 +317,11 @@ def main() -> None:
         if not values:
             parser.error(f"--stats {item!r}: expected ENV=B1,B2,... (env steps)")
         budgets[env] = [float(v) for v in values.split(",")]
+    for env_dir in env_dirs if args.baseline else ():  # every env checked before any prints
+        runs, left_out = load_runs(env_dir, epochs.get(env_dir.name), args.evaluation)
+        if runs and args.baseline not in runs:
+            what = SETS[args.evaluation][1]
+            parser.error(missing_baseline(env_dir, args.baseline, runs, left_out, what))
     for env_dir in env_dirs:
         stats = budgets.get(env_dir.name, []) if args.stats is not None else None
         print(

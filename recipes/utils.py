@@ -25,6 +25,7 @@ from torchrl_ebp.envs import UnknownEnvError, make_goal_env
 # isort: split
 import numpy as np
 import torch
+from agent import INITS
 from evaluation import object_moved
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
@@ -314,6 +315,7 @@ _CONFIG_RANGES = {  # key: (predicate, what it expects)
         "default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"
     ),
     "precision": _one_of("fp32", "bf16"),
+    "network.init": _one_of(*INITS),
 }
 
 

@@ -485,3 +485,36 @@ def test_recipe_with_learner_and_buffer_on_cuda_resumes_exactly(tmp_path, algo, 
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     for name in ("test/success", "train/loss_critic", "train/loss_actor", "buffer/energy_mean"):
         assert scalar(part, name) == scalar(whole, name), name
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "td3", "sac"])
+@pytest.mark.parametrize("init", ["xavier", "default"])
+def test_network_init_reaches_every_layer_of_every_learner(algo, init):
+    """Every weight and bias the loss holds (actor, critics, the twin critics' stacked copies,
+    the DDPG targets), output layers included: Glorot-uniform weights in ±sqrt(6 / (in + out))
+    and zero biases, or nn.Linear's own U(±1 / sqrt(in)) for both; a layer of >= 256 weights
+    reaches past 0.9 of its bound (0.9^256 ~ 2e-12 of missing it by chance). FetchReach: the
+    actor's first layer has 10 + 3 inputs, bounds sqrt(6 / 269) = 0.1494 or 1 / sqrt(13) =
+    0.2774."""
+    cfg = compose("env=fetch_reach", f"algo={algo}", f"network.init={init}")
+    env = utils.env_maker(cfg.env)()
+    torch.manual_seed(0)
+    _, _, _, learner = learners.make_learner(cfg, env, CPU)
+    env.close()
+    tensors = dict(learner.loss_module.state_dict())
+    weights = {k: v for k, v in tensors.items() if k.endswith("weight") and v.ndim >= 2}
+    assert len(weights) >= 8  # actor and critic(s), 4 layers each, and their targets or copies
+    first = {round(float(w.abs().max()), 4) for w in weights.values() if w.shape[-1] == 13}
+    assert first and max(first) <= (0.1494 if init == "xavier" else 0.2774) + 1e-4
+    for key, weight in weights.items():
+        fan_out, fan_in = weight.shape[-2:]
+        bound = math.sqrt(6 / (fan_in + fan_out)) if init == "xavier" else 1 / math.sqrt(fan_in)
+        top = float(weight.abs().max())
+        assert top <= bound * (1 + 1e-5), (key, top, bound)
+        if fan_in * fan_out >= 256:
+            assert top > 0.9 * bound, (key, top, bound)
+        bias = tensors[key.removesuffix("weight") + "bias"]
+        if init == "xavier":
+            assert float(bias.abs().max()) == 0.0, key
+        else:
+            assert 0 < float(bias.abs().max()) <= bound * (1 + 1e-5), key

@@ -236,6 +236,7 @@ def _compose(*overrides):
         ("optim.actor_lr=0", "optim.actor_lr=0: expected a finite number > 0"),
         ("seed=1.5", "seed=1.5: expected an int >= 0"),
         ("network.hidden=[256,0]", r"network.hidden=\[256, 0\]: expected a list of ints"),
+        ("network.init=glorot", "network.init='glorot': expected one of xavier, default"),
     ],
 )
 def test_the_recipe_config_is_checked_naming_the_key_and_range(recipe_utils, override, message):

@@ -80,10 +80,13 @@ def fake_run(
     status="finished",
     at_reset=None,
     energy_td_r: dict | None = None,
+    epoch_s: float = 10.0,
 ):
-    """A run's exported logs, one epoch each 1000 env steps; ``energy_td_r``: ``{step: r}``."""
+    """A run's exported logs, one epoch each 1000 env steps and ``epoch_s`` seconds;
+    ``energy_td_r``: ``{step: r}``."""
     run = results / "push" / arm / f"seed{seed}"
-    scalars = {"test/success": success, "time/wall": [10.0 * (k + 1) for k in range(len(success))]}
+    walls = [epoch_s * (k + 1) for k in range(len(success))]
+    scalars = {"test/success": success, "time/wall": walls}
     if at_reset is not None:
         scalars["test/success_at_reset"] = at_reset
     rows = {name: dict(enumerate(values, 1)) for name, values in scalars.items()}
@@ -277,8 +280,8 @@ def test_report_compares_every_arm_with_the_baseline_arm_on_request(tmp_path):
     own final success (0.5, first at 2000) over each arm's (EBP 1000: 2.00×; HER 3000: 0.67×),
     named in the text and the header; an arm the env has no runs of is refused by name."""
     results = tmp_path / "results"
-    fake_run(results, "uniform", 1, [0.0, 0.0, 0.5])
-    fake_run(results, "bare", 1, [0.0, 0.5, 0.5])
+    fake_run(results, "uniform", 1, [0.0, 0.0, 0.5], epoch_s=12.0)
+    fake_run(results, "bare", 1, [0.0, 0.5, 0.5], epoch_s=8.0)
     fake_run(results, "ebp", 1, [0.5, 1.0, 1.0])
 
     def report(*args):
@@ -292,10 +295,43 @@ def test_report_compares_every_arm_with_the_baseline_arm_on_request(tmp_path):
     rows = {line.split(" | ")[0]: line.split(" | ") for line in out.stdout.splitlines()}
     assert rows["| bare PyTorch DDPG+HER"][7] == "1.00×"
     assert rows["| HER+EBP"][7] == "2.00×" and rows["| HER"][7] == "0.67×"
+    # s / epoch 12, 8, 10: the epoch time against the bare arm's 8 s
+    assert rows["| HER"][9] == "1.50×" and rows["| HER+EBP"][9] == "1.25×"
     default = {line.split(" | ")[0]: line.split(" | ") for line in report().stdout.splitlines()}
     assert default["| HER+EBP"][7] == "3.00×" and default["| bare PyTorch DDPG+HER"][7] == "1.50×"
+    assert default["| bare PyTorch DDPG+HER"][9] == "0.67×"  # against HER's 12 s
     refused = report("--baseline", "per")
-    assert refused.returncode != 0
+    assert refused.returncode != 0 and refused.stdout == ""  # refused before any env is printed
     assert (
-        "--baseline per: " in refused.stderr and "(its arms: bare, ebp, uniform)" in refused.stderr
+        "--baseline per: " in refused.stderr and "its arms: bare, ebp, uniform." in refused.stderr
     )
+
+
+def test_report_stats_against_a_baseline_and_one_short_of_the_budget(tmp_path):
+    """``--stats --baseline bare``: P(arm > bare) in the statistics at 3000 steps, a score the
+    mean of a run's evaluations so far (EBP 0.83 beats bare's 0.33: 1.00; HER's 0.17 loses:
+    0.00); a bare run short of the budget leaves the statistics
+    without that comparison, and the report says so instead of dropping the table silently."""
+    pytest.importorskip("rliable")
+    results = tmp_path / "results"
+    fake_run(results, "uniform", 1, [0.0, 0.0, 0.5])
+    fake_run(results, "bare", 1, [0.0, 0.5, 0.5])
+    fake_run(results, "ebp", 1, [0.5, 1.0, 1.0])
+
+    def report(*args):
+        command = [sys.executable, "recipes/report.py", str(results), "--baseline", "bare"]
+        out = subprocess.run(
+            [*command, *args], cwd=ROOT, capture_output=True, text=True, timeout=120
+        )
+        assert out.returncode == 0, out.stderr
+        return out.stdout
+
+    text = report("--stats", "push=3000")
+    assert "| P(arm > bare PyTorch DDPG+HER) | @ 3000 |" in text
+    assert "| HER+EBP | 1.00 [" in text and "| HER | 0.00 [" in text
+    fake_run(results, "uniform", 1, [0.0, 0.0, 0.5, 0.5])  # a fourth epoch: the budget 4000
+    fake_run(results, "ebp", 1, [0.5, 1.0, 1.0, 1.0])
+    text = report("--stats", "push=4000")
+    assert "P(arm > bare" not in text.split("No P(arm")[0]
+    assert "short of 4000 env steps: bare PyTorch DDPG+HER seed1 (3000)" in text
+    assert "No P(arm > bare PyTorch DDPG+HER) and no sample efficiency against it" in text
