@@ -532,6 +532,35 @@ def test_critic_target_is_clipped_to_the_return_range(agent):
     )
 
 
+def test_the_time_limit_step_bootstraps_as_the_baselines_do(agent):
+    """Fetch episodes end by the time limit only: the last step is done and truncated, never
+    terminated, and its target bootstraps ``r + gamma Q'(s', pi'(s'))`` as every other step's
+    (the baselines never mask). The same targets with done and truncated cleared everywhere;
+    with the last step marked terminated, its target is its reward alone."""
+    *_, loss, _, batch = agent
+    last = batch.shape[0] - 1
+    assert batch["next", "done"][last].item() and batch["next", "truncated"][last].item()
+    assert not batch["next", "terminated"].any()
+
+    def targets(td):
+        return loss.value_estimator.value_estimate(
+            td, target_params=loss._cached_target_params
+        ).reshape(-1)
+
+    as_run = targets(batch.clone())
+    cleared = batch.clone()
+    cleared["next", "done"] = torch.zeros_like(cleared["next", "done"])
+    cleared["next", "truncated"] = torch.zeros_like(cleared["next", "truncated"])
+    assert torch.equal(targets(cleared), as_run)
+    ended = batch.clone()
+    ended["next", "terminated"][last] = True
+    ended["next", "done"][last] = True
+    masked = targets(ended)
+    reward = batch["next", "reward"].reshape(-1)[last].clamp(-50, 0)
+    assert masked[last] == reward and not torch.equal(masked[last], as_run[last])
+    assert torch.equal(masked[:last], as_run[:last])
+
+
 def test_actor_loss_adds_the_action_penalty(agent):
     _, actor, critic, *_, loss, _, batch = agent
     out = loss(batch.clone())
