@@ -18,7 +18,6 @@ import socket
 import tempfile
 import time
 from contextlib import contextmanager
-from datetime import timedelta
 from pathlib import Path
 
 from omegaconf import DictConfig
@@ -262,22 +261,6 @@ def _probe_functions():
 
 
 weights_digest, _worker_probe = _probe_functions()
-
-
-WEIGHT_SYNC_WAIT = timedelta(seconds=300)
-
-
-def wait_longer_for_weight_sync() -> None:
-    """Lets this process wait ``WEIGHT_SYNC_WAIT`` (TorchRL's own default wait for the workers,
-    ``_setup_distributed_connection_sender(timeout=300)``) instead of TorchRL 0.15's fixed 60 s
-    (``torchrl.weight_update._ray._DIST_TIMEOUT``, read at call time) for every Ray actor to join
-    the Gloo group its weights go through. On a loaded 2-core box the actors can take longer than
-    60 s to start, and the run then failed with ``DistStoreError: wait timeout after 60000ms``
-    (seen in the fast tier under two background runs). This is the one place that touches it;
-    ``tests/test_compat.py`` checks the name."""
-    from torchrl.weight_update import _ray
-
-    _ray._DIST_TIMEOUT = max(_ray._DIST_TIMEOUT, WEIGHT_SYNC_WAIT)
 
 
 class PlacedRayCollector(RayCollector):

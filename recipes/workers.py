@@ -16,7 +16,7 @@ from collections.abc import Iterator
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from ray_cluster import PlacedRayCollector, wait_longer_for_weight_sync
+from ray_cluster import PlacedRayCollector
 from tensor_policy import collection_policy
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
@@ -159,7 +159,6 @@ def _ray_collector(cfg, make, policy, deterministic: bool, device, **kwargs) -> 
     remote = dict(num_cpus=cpus, num_gpus=0, memory=None)
     if cfg.ray.spread:
         remote["scheduling_strategy"] = "SPREAD"
-    wait_longer_for_weight_sync()
     return PlacedRayCollector(
         [make] * workers,
         policy,

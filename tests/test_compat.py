@@ -3,10 +3,6 @@ the recipes), checked so that an upgrade that changes one fails here, naming it.
 
 from __future__ import annotations
 
-import datetime
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 from tensordict import TensorDict
@@ -105,13 +101,6 @@ def test_the_recipes_private_uses_exist():
     from ray._private import ray_constants
 
     assert hasattr(ray_constants, "ENABLE_RAY_CLUSTER"), ray.__version__
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-    import ray_cluster
-    from torchrl.weight_update import _ray
-
-    assert isinstance(_ray._DIST_TIMEOUT, datetime.timedelta)  # what the weight sync waits
-    ray_cluster.wait_longer_for_weight_sync()
-    assert _ray._DIST_TIMEOUT == datetime.timedelta(seconds=300)
 
 
 def test_the_dispatch_mode_of_the_counters_exists():
