@@ -45,35 +45,29 @@ def layout_children(
 class MLPFunction:
     """``mlp(*inputs)`` of a TorchRL ``MLP`` (its inputs concatenated, then each layer) with
     ``F.linear`` and ``torch.relu`` called directly: the ops ``nn.Linear`` and ``nn.ReLU`` run,
-    without a module call per layer (≈ 2 % of an update here: docs/benchmarks.md, session 22).
-    Other layers are called as modules; the parameters are read per call, so in-place updates,
-    loaded state dicts and swapped-in weights are seen. Picklable (no closures): the workers'
-    collectors and Ray actors ship the policy that holds it."""
+    without a module call per layer (≈ 1.5 % of an update here: docs/benchmarks.md, The tensor
+    path). Other layers are called as modules; the parameters are read per call, so in-place
+    updates and loaded state dicts are seen."""
 
     def __init__(self, mlp: MLP):
         if not isinstance(mlp, MLP) or mlp._reshape_out:
             raise TypeError("tensor_networks: expected a TorchRL MLP with a flat output.")
         self.module = mlp
-        self._layers = [(_layer_kind(layer), layer) for layer in mlp]
+        self._steps = [_layer_function(layer) for layer in mlp]
 
     def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
         h = torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0]  # MLP.forward's
-        for kind, layer in self._layers:
-            if kind == "linear":
-                h = linear(h, layer.weight, layer.bias)
-            elif kind == "relu":
-                h = torch.relu(h)
-            else:
-                h = layer(h)
+        for step in self._steps:
+            h = step(h)
         return h
 
 
-def _layer_kind(layer: nn.Module) -> str:
+def _layer_function(layer: nn.Module):
     if type(layer) is nn.Linear:
-        return "linear"
+        return lambda h: linear(h, layer.weight, layer.bias)
     if type(layer) is nn.ReLU and not layer.inplace:
-        return "relu"
-    return "module"
+        return torch.relu
+    return layer
 
 
 class TensorActor:

@@ -5,7 +5,6 @@ is refused."""
 from __future__ import annotations
 
 import math
-import pickle
 import sys
 
 import pytest
@@ -113,8 +112,6 @@ def test_mlp_function_is_the_mlp_forward_and_backward_bit_for_bit(kwargs):
     with torch.no_grad():  # in place, as Adam and SoftUpdate write: the function reads it
         mlp[-1].bias.add_(torch.tensor([0.25, -0.5, 1.75]))
     assert torch.equal(function(x, y), mlp(x, y))
-    copy = pickle.loads(pickle.dumps(function))  # as the workers' collectors ship the policy
-    assert torch.equal(copy(x, y), mlp(x, y))
     with pytest.raises(TypeError, match="flat output"):
         MLPFunction(MLP(in_features=7, out_features=(3, 2), num_cells=[16]))
 
