@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
-from torch.nn.functional import linear, softplus
+from torch.nn.functional import softplus
 from torchrl.modules import MLP, SafeProbabilisticModule, TanhModule, TanhNormal, ValueOperator
 from torchrl.modules.distributions.utils import safetanh_noeps
 
@@ -42,34 +42,6 @@ def layout_children(
     return children
 
 
-class MLPFunction:
-    """``mlp(*inputs)`` of a TorchRL ``MLP`` (its inputs concatenated, then each layer) with
-    ``F.linear`` and ``torch.relu`` called directly: the ops ``nn.Linear`` and ``nn.ReLU`` run,
-    without a module call per layer (≈ 1.5 % of an update here: docs/benchmarks.md, The tensor
-    path). Other layers are called as modules; the parameters are read per call, so in-place
-    updates and loaded state dicts are seen."""
-
-    def __init__(self, mlp: MLP):
-        if not isinstance(mlp, MLP) or mlp._reshape_out:
-            raise TypeError("tensor_networks: expected a TorchRL MLP with a flat output.")
-        self.module = mlp
-        self._steps = [_layer_function(layer) for layer in mlp]
-
-    def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
-        h = torch.cat(inputs, -1) if len(inputs) > 1 else inputs[0]  # MLP.forward's
-        for step in self._steps:
-            h = step(h)
-        return h
-
-
-def _layer_function(layer: nn.Module):
-    if type(layer) is nn.Linear:
-        return lambda h: linear(h, layer.weight, layer.bias)
-    if type(layer) is nn.ReLU and not layer.inplace:
-        return torch.relu
-    return layer
-
-
 class TensorActor:
     """``π(o, g) = low + (high − low)·(tanh(MLP(ô, ĝ)) + 1)/2``: TanhModule's steps."""
 
@@ -81,8 +53,7 @@ class TensorActor:
             raise TypeError("tensor_networks: the actor's MLP or TanhModule is not agent.py's.")
         self.in_keys = (obs.in_keys[0], goal.in_keys[0])
         self.out_key = tanh.out_keys[0]
-        self._obs, self._goal, self._tanh = obs.module, goal.module, tanh
-        self._mlp = MLPFunction(mlp.module)
+        self._obs, self._goal, self._mlp, self._tanh = obs.module, goal.module, mlp.module, tanh
         self._bounds = f"{self.out_key}_low", f"{self.out_key}_high"  # read per call, as TanhModule
         self._rescale = bool(tanh.non_trivial)  # TanhModule tests the dict: always rescales
 
@@ -108,14 +79,13 @@ class TensorCritic:
         self.in_keys = (obs.in_keys[0], goal.in_keys[0], rescale.in_keys[0])
         self._obs, self._goal, self._rescale = obs.module, goal.module, rescale.module
         self.mlp = value.module
-        self._mlp = MLPFunction(value.module)
 
     def inputs(self, obs: torch.Tensor, goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The MLP's input ``[ô, ĝ, a / max_u]``: ``[B, obs + goal + action]``."""
         return torch.cat([self._obs(obs), self._goal(goal), self._rescale(action)], -1)
 
     def __call__(self, obs: torch.Tensor, goal: torch.Tensor, action: torch.Tensor):
-        return self._mlp(self.inputs(obs, goal, action))
+        return self.mlp(self.inputs(obs, goal, action))
 
 
 def tanh_normal_rsample_and_log_prob(loc, scale, bounds=None):
@@ -190,8 +160,12 @@ class TensorGaussianActor:
                 f"{names}, its network writes {extract.out_keys}."
             )
         self.in_keys = (obs.in_keys[0], goal.in_keys[0])
-        self._obs, self._goal, self._extract = obs.module, goal.module, extract.module
-        self._mlp = MLPFunction(mlp.module)
+        self._obs, self._goal, self._mlp, self._extract = (
+            obs.module,
+            goal.module,
+            mlp.module,
+            extract.module,
+        )
         self._kwargs = prob.distribution_kwargs  # the bounds, read per call as get_dist does
         low, high = _bounds(self._kwargs, torch.device("cpu"))
         if not (high > low).all():

@@ -21,7 +21,6 @@ sys.path.insert(0, str(ROOT / "recipes"))
 import agent  # noqa: E402
 import agent_sac  # noqa: E402
 from tensor_networks import (  # noqa: E402
-    MLPFunction,
     TensorActor,
     TensorCritic,
     TensorGaussianActor,
@@ -83,37 +82,6 @@ def test_tensor_actor_is_the_sequential_actor_bit_for_bit(low, high):
         td = module(td)
     mid, half = (low + high) / 2, (high - low) / 2
     torch.testing.assert_close(got, mid + half * td["action_param"].tanh())
-
-
-@pytest.mark.parametrize(
-    "kwargs",
-    [
-        {},  # agent.make_mlp's layout: Linear, ReLU, ..., Linear
-        {
-            "activation_class": torch.nn.Tanh,
-            "norm_class": torch.nn.LayerNorm,
-            "norm_kwargs": {"normalized_shape": 16},
-        },  # layers called as modules
-    ],
-)
-def test_mlp_function_is_the_mlp_forward_and_backward_bit_for_bit(kwargs):
-    torch.manual_seed(3)
-    mlp = MLP(in_features=7, out_features=3, num_cells=[16, 16], **kwargs)
-    function = MLPFunction(mlp)
-    x, y = torch.randn(32, 4, requires_grad=True), torch.randn(32, 3, requires_grad=True)
-    grads = []
-    for forward in (mlp, function):
-        out = forward(x, y)  # two inputs: concatenated first, as MLP.forward does
-        (out * torch.arange(1.0, 4.0)).sum().backward()  # non-uniform output weights
-        grads.append((out.detach(), x.grad, y.grad, *(p.grad for p in mlp.parameters())))
-        x.grad = y.grad = None
-        mlp.zero_grad(set_to_none=True)
-    assert all(torch.equal(a, b) for a, b in zip(*grads, strict=True))
-    with torch.no_grad():  # in place, as Adam and SoftUpdate write: the function reads it
-        mlp[-1].bias.add_(torch.tensor([0.25, -0.5, 1.75]))
-    assert torch.equal(function(x, y), mlp(x, y))
-    with pytest.raises(TypeError, match="flat output"):
-        MLPFunction(MLP(in_features=7, out_features=(3, 2), num_cells=[16]))
 
 
 def test_tensor_critic_is_the_sequential_critic_bit_for_bit():
