@@ -17,6 +17,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import Compose, DoubleToFloat, GymEnv, TransformedEnv
 
 from torchrl_ebp import TrajectoryEnergy, energy_preset
+from torchrl_ebp.rewards import gymnasium_env
 
 ENV_IDS = ("FetchPickAndPlace-v4", "HandManipulateBlock-v1")
 
@@ -28,7 +29,7 @@ def episode_energies(env_id: str, episodes: int, seed: int) -> torch.Tensor:
         base, Compose(DoubleToFloat(), TrajectoryEnergy(**energy_preset(env_id, base)))
     )
     env.set_seed(seed)
-    T = base._env.spec.max_episode_steps
+    T = gymnasium_env(base).spec.max_episode_steps
     collector = Collector(
         env, policy=None, frames_per_batch=T * episodes, total_frames=T * episodes
     )

@@ -134,12 +134,14 @@ def report_env(
     budgets: list[float] | None = None,
     evaluation: str = "test",
     baseline: str | None = None,
+    loaded: tuple[dict, list[str]] | None = None,
 ) -> str:
     """The env's table (and, with ``budgets``, the rliable statistics of ``report_stats``),
     scored on the ``evaluation`` set (``SETS``), every arm against ``baseline`` (HER,
     ``uniform``, when None; an arm named but without runs here is refused); with ``out_dir``,
-    also ``out_dir/<env>/`` ``report.md``, ``curves.png`` (and ``stats.png``)."""
-    runs, left_out = load_runs(env_dir, epochs, evaluation)
+    also ``out_dir/<env>/`` ``report.md``, ``curves.png`` (and ``stats.png``). ``loaded``: what
+    :func:`load_runs` returned for these arguments, where the caller has read it already."""
+    runs, left_out = loaded if loaded is not None else load_runs(env_dir, epochs, evaluation)
     last, what = SETS[evaluation]
     left = f" Left out: {', '.join(left_out)}." if left_out else ""
     if not runs:
@@ -317,16 +319,22 @@ def main() -> None:
         if not values:
             parser.error(f"--stats {item!r}: expected ENV=B1,B2,... (env steps)")
         budgets[env] = [float(v) for v in values.split(",")]
-    for env_dir in env_dirs if args.baseline else ():  # every env checked before any prints
-        runs, left_out = load_runs(env_dir, epochs.get(env_dir.name), args.evaluation)
-        if runs and args.baseline not in runs:
+    loaded = {d: load_runs(d, epochs.get(d.name), args.evaluation) for d in env_dirs}
+    for env_dir, (runs, left_out) in loaded.items() if args.baseline else ():
+        if runs and args.baseline not in runs:  # every env checked before any prints
             what = SETS[args.evaluation][1]
             parser.error(missing_baseline(env_dir, args.baseline, runs, left_out, what))
     for env_dir in env_dirs:
         stats = budgets.get(env_dir.name, []) if args.stats is not None else None
         print(
             report_env(
-                env_dir, out, epochs.get(env_dir.name), stats, args.evaluation, args.baseline
+                env_dir,
+                out,
+                epochs.get(env_dir.name),
+                stats,
+                args.evaluation,
+                args.baseline,
+                loaded=loaded[env_dir],
             )
         )
     if out is None:

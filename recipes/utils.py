@@ -31,11 +31,11 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase
 
 from torchrl_ebp.energy import check_energy_params
 from torchrl_ebp.per import HindsightPERSampler
-from torchrl_ebp.rewards import unwrapped_env
+from torchrl_ebp.rewards import gymnasium_env, unwrapped_env
 from torchrl_ebp.sampler import EnergyPrioritizedSampler
 from torchrl_ebp.storage import IndexSelectStorage
 from torchrl_ebp.trajectories import episode_starts
@@ -129,11 +129,6 @@ def make_env(env_cfg: DictConfig) -> EnvBase:
         ) from err
 
 
-def gym_env(env: EnvBase):
-    """The unwrapped gymnasium env inside ``make_goal_env``'s env."""
-    return unwrapped_env(env)
-
-
 def evaluation_scores(test: TensorDictBase, reward_fn: Callable) -> tuple[float, float]:
     """``(success, success_at_reset)`` of ``[E·T]`` test frames (whole episodes): the share of
     episodes with ``is_success`` at their last step, and of those that start at their goal
@@ -180,13 +175,12 @@ def check_env(env: EnvBase, env_cfg: DictConfig, reward_fn: Callable) -> None:
         check_energy_params(goal_dim, **OmegaConf.to_container(env_cfg.energy))
     except ValueError as err:
         raise ValueError(f"env.energy does not fit {env_cfg.id}: {err} {hint}.") from err
-    unwrapped = gym_env(env)
+    unwrapped = unwrapped_env(env)
     if abs(unwrapped.dt - env_cfg.energy.dt) > 1e-9:
         raise ValueError(
             f"{env_cfg.id} has dt={unwrapped.dt} but env.energy.dt={env_cfg.energy.dt}: {hint}."
         )
-    base = env.base_env if isinstance(env, TransformedEnv) else env  # the GymWrapper
-    horizon = base._env.spec.max_episode_steps  # its gymnasium env's TimeLimit
+    horizon = gymnasium_env(env).spec.max_episode_steps  # its TimeLimit
     if horizon != env_cfg.horizon:
         raise ValueError(
             f"{env_cfg.id} has episodes of {horizon} steps but env.horizon={env_cfg.horizon}: "
@@ -212,7 +206,7 @@ def check_reward_fn(env: EnvBase, env_cfg: DictConfig, reward_fn: Callable, hint
     ]
     achieved, goal = (torch.cat(column) for column in zip(*pairs, strict=True))
     ours = reward_fn(achieved, goal).reshape(-1)
-    unwrapped = gym_env(env)
+    unwrapped = unwrapped_env(env)
     theirs = torch.as_tensor(
         np.array(
             [

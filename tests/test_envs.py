@@ -13,7 +13,7 @@ from torchrl.envs.libs.gym import default_info_dict_reader
 
 from torchrl_ebp import TrajectoryEnergy, energy_preset, make_goal_env
 from torchrl_ebp.envs import float32_observations
-from torchrl_ebp.rewards import unwrapped_env
+from torchrl_ebp.rewards import gymnasium_env, unwrapped_env
 
 gym.register_envs(gymnasium_robotics)
 
@@ -68,6 +68,9 @@ def test_frames_and_specs_equal_torchrls_double_to_float(env_id, stream_energy):
         if stream_energy
         else ours._env.unwrapped
     )
+    wrapped = ours.base_env._env if stream_energy else ours._env  # gymnasium's wrappers kept
+    assert gymnasium_env(ours) is wrapped and gymnasium_env(wrapped) is wrapped
+    assert gymnasium_env(ours).spec.max_episode_steps == horizon  # what check_env reads
 
 
 def test_the_cast_rounds_each_entry_to_nearest_and_types_the_space():

@@ -28,6 +28,7 @@ __all__ = [
     "HAND_TASKS",
     "HandReward",
     "fetch_reward",
+    "gymnasium_env",
     "hand_reward",
     "reward_fn_for_env",
     "reward_fn_for_id",
@@ -291,19 +292,27 @@ def reward_fn_for_id(env_id: str) -> RewardFn:
     return hand_reward(**HAND_TASKS[task])
 
 
-def unwrapped_env(env: Any) -> Any:
-    """The innermost (unwrapped) gymnasium env of a gymnasium env, a TorchRL ``GymEnv``/
-    ``GymWrapper`` or a ``TransformedEnv`` of one; of a gymnasium ``SyncVectorEnv``, its first
-    env's (they are copies of one task)."""
+def gymnasium_env(env: Any) -> Any:
+    """The gymnasium env, its gymnasium wrappers kept (``TimeLimit``: ``.spec``), inside a TorchRL
+    ``GymEnv``/``GymWrapper`` or a ``TransformedEnv`` of one; a gymnasium env is returned as is."""
     while True:
         if hasattr(env, "base_env"):  # torchrl TransformedEnv
             env = env.base_env
         elif hasattr(env, "_env"):  # torchrl GymWrapper / GymEnv
             env = env._env
-        elif isinstance(getattr(env, "envs", None), (list, tuple)) and env.envs:  # SyncVectorEnv
-            env = env.envs[0]
         else:
-            return getattr(env, "unwrapped", env)
+            return env
+
+
+def unwrapped_env(env: Any) -> Any:
+    """The innermost (unwrapped) gymnasium env of a gymnasium env, a TorchRL ``GymEnv``/
+    ``GymWrapper`` or a ``TransformedEnv`` of one; of a gymnasium ``SyncVectorEnv``, its first
+    env's (they are copies of one task)."""
+    env = gymnasium_env(env)
+    envs = getattr(env, "envs", None)
+    if isinstance(envs, (list, tuple)) and envs:  # SyncVectorEnv
+        env = envs[0]
+    return getattr(env, "unwrapped", env)
 
 
 def reward_fn_for_env(env: Any) -> RewardFn:
