@@ -504,6 +504,7 @@ def test_smoke_one_short_epoch(tmp_path, preset):
 
 @pytest.fixture
 def agent():
+    torch.manual_seed(0)  # the nets' init and the rollout's noise: the same agent in any order
     cfg = compose("env=fetch_reach")
     env = utils.env_maker(cfg.env)()
     actor, critic, policy, normalizers = recipe_agent.make_agent(cfg, env, torch.device("cpu"))
@@ -539,6 +540,9 @@ def test_the_time_limit_step_bootstraps_as_the_baselines_do(agent):
     with the last step marked terminated, its target is its reward alone."""
     *_, loss, _, batch = agent
     last = batch.shape[0] - 1
+    batch = batch.clone()
+    # a failed last step (reward -1): a solved one (0) with Q' > 0 clips to 0 either way
+    batch["next", "reward"][last] = -1.0
     assert batch["next", "done"][last].item() and batch["next", "truncated"][last].item()
     assert not batch["next", "terminated"].any()
 
