@@ -37,7 +37,7 @@ seed: 3
 device: auto
 threads: 1
 run_dir: /root/runs/batched/fetch_push/ebp/seed3
-resume: null
+resume: /root/runs/batched/fetch_push/ebp/seed3
 compile: false
 compile_mode: default
 precision: fp32
