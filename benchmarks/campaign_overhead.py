@@ -10,15 +10,15 @@ Usage::
 
 Each process builds ``overhead_arms``' arms (the recipe's learner for every ``--algos`` ×
 ``--samplers``, the DDPG ``ebp`` arm again with ``collector.tensor_policy=false`` unless
-``--no-sequential``, again with ``collector.batch_episodes=true`` unless ``--no-batched``, and
-``bare_ddpg_her.py``, also on a vector env of a cycle's episodes unless ``--no-batched``) and
-runs ``--epochs`` epochs of each, the arms in turn every cycle, each epoch closed by its test
-episodes and checkpoint; seconds per run-epoch are split into collect, sample, update, test and
-checkpoint. The targets (issue 39; PASS /
-MISS, never asserted): the recipe's DDPG ``ebp`` run-epoch ≤ 1.05× the bare loop's, its
-collection ≤ 1.2× the bare loop's, SAC's run-epoch ≤ 1.5× DDPG's. Ratios are taken within
-each process (the same load) and then their median over the processes. Details:
-``docs/benchmarks.md``, Campaign mode.
+``--no-sequential``, again with ``collector.batch_episodes=false`` (one env, episode after
+episode: the default before 2026-12-23) unless ``--no-one-env``, and ``bare_ddpg_her.py``,
+also on a vector env of a cycle's episodes, as the recipe's default steps them, unless
+``--no-one-env``) and runs ``--epochs`` epochs of each, the arms in turn every cycle, each
+epoch closed by its test episodes and checkpoint; seconds per run-epoch are split into collect,
+sample, update, test and checkpoint. The targets (issue 39; PASS / MISS, never asserted):
+the recipe's DDPG ``ebp`` run-epoch ≤ 1.05× the bare loop's, its collection ≤ 1.2× the bare
+loop's, SAC's run-epoch ≤ 1.5× DDPG's. Ratios are taken within each process (the same load)
+and then their median over the processes. Details: ``docs/benchmarks.md``, Campaign mode.
 """
 
 from __future__ import annotations
@@ -43,19 +43,20 @@ TARGETS = (  # (name, numerator arm, denominator arm, phase or "total", threshol
 # the DDPG ebp arm once more, its policies stepped as TensorDictSequentials (the recipe before
 # collector.tensor_policy): the tensor policy's gain, in the same processes
 SEQUENTIAL = ("ddpg_ebp_sequential", "ddpg", "ebp", ("collector.tensor_policy=false",))
-# the DDPG ebp arm with each cycle's (and each test's) episodes stepping together in one vector
-# env (collector.batch_episodes=true), and the bare loop stepping its episodes the same way
-BATCHED = ("ddpg_ebp_batched", "ddpg", "ebp", ("collector.batch_episodes=true",))
+# the DDPG ebp arm with one env stepping each cycle's (and each test's) episodes one after the
+# other (collector.batch_episodes=false; the default, true, steps them in one vector env), and
+# the bare loop stepping its episodes in a vector env as the recipe's default does
+ONE_ENV = ("ddpg_ebp_one_env", "ddpg", "ebp", ("collector.batch_episodes=false",))
 GAINS = (  # (name, arm, reference arm, phase): ratios reported, no target
     ("tensor_policy_collect_vs_sequential", "ddpg_ebp", "ddpg_ebp_sequential", "collect"),
     ("tensor_policy_run_epoch_vs_sequential", "ddpg_ebp", "ddpg_ebp_sequential", "total"),
     ("sequential_collect_vs_bare", "ddpg_ebp_sequential", "bare", "collect"),
-    ("batched_collect_vs_bare", "ddpg_ebp_batched", "bare", "collect"),
-    ("batched_run_epoch_vs_bare", "ddpg_ebp_batched", "bare", "total"),
-    ("batched_collect_vs_unbatched", "ddpg_ebp_batched", "ddpg_ebp", "collect"),
-    ("batched_test_vs_unbatched", "ddpg_ebp_batched", "ddpg_ebp", "test"),
-    ("batched_collect_vs_bare_vector", "ddpg_ebp_batched", "bare_vector", "collect"),
-    ("batched_run_epoch_vs_bare_vector", "ddpg_ebp_batched", "bare_vector", "total"),
+    ("one_env_collect_vs_bare", "ddpg_ebp_one_env", "bare", "collect"),
+    ("one_env_run_epoch_vs_bare", "ddpg_ebp_one_env", "bare", "total"),
+    ("batched_collect_vs_one_env", "ddpg_ebp", "ddpg_ebp_one_env", "collect"),
+    ("batched_test_vs_one_env", "ddpg_ebp", "ddpg_ebp_one_env", "test"),
+    ("batched_collect_vs_bare_vector", "ddpg_ebp", "bare_vector", "collect"),
+    ("batched_run_epoch_vs_bare_vector", "ddpg_ebp", "bare_vector", "total"),
 )
 
 
@@ -74,10 +75,10 @@ def parse_args(argv=None):
         help="leave out the DDPG ebp arm with collector.tensor_policy=false",
     )
     parser.add_argument(
-        "--no-batched",
-        dest="batched",
+        "--no-one-env",
+        dest="one_env",
         action="store_false",
-        help="leave out the DDPG ebp arm with collector.batch_episodes=true and the bare loop "
+        help="leave out the DDPG ebp arm with collector.batch_episodes=false and the bare loop "
         "on a vector env of a cycle's episodes",
     )
     parser.add_argument("--seed", type=int, default=1)
@@ -115,13 +116,13 @@ def child(args) -> None:
         (f"{a}_{s}", a, s, ()) for a in args.algos.split(",") for s in args.samplers.split(",")
     ]
     arms = []
-    optional = [*([SEQUENTIAL] if args.sequential else []), *([BATCHED] if args.batched else [])]
+    optional = [*([SEQUENTIAL] if args.sequential else []), *([ONE_ENV] if args.one_env else [])]
     for name, algo, sampler, extra in [*specs, *optional]:
         arm = RecipeArm(sampler, {**sched, "algo": algo}, seed, extra)
         arm.name = name
         arms.append(arm)
     arms.append(BareArm(arms[0].cfg, seed, 1))
-    if args.batched:  # a cycle's episodes (and the test's) in one SyncVectorEnv
+    if args.one_env:  # a cycle's episodes (and the test's) in one SyncVectorEnv
         arms.append(BareArm(arms[0].cfg, seed, sched["episodes_per_cycle"]))
         arms[-1].name = "bare_vector"
     try:

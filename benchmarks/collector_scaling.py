@@ -9,7 +9,8 @@ Usage::
 Setups: ``local_1`` (``Collector``), ``local_2`` (``MultiSyncCollector``), ``parallel_env_2``
 (``Collector`` over ``ParallelEnv(2)``), ``local_1_batched`` and ``local_2_batched`` (each
 worker's episodes stepping together in one vector env: ``collector.batch_episodes=true``),
-``ray_1`` and ``ray_2`` (``RayCollector`` on a local instance, when Ray is installed). Then,
+``ray_1`` and ``ray_2`` (``RayCollector`` on a local instance, when Ray is installed); every
+setup but the ``_batched`` ones steps one env per worker, episode after episode. Then,
 in a second phase (a driver joins one Ray cluster at a time), ``ray_2nodes_2``: 2 workers
 spread over the 2 worker nodes of a ``ray.cluster_utils`` cluster on 127.0.0.1, timed beside a
 second ``local_1`` as that phase's reference. A cycle is the recipe's ``workers.collect``,
@@ -46,12 +47,15 @@ from torchrl.envs.utils import ExplorationType  # noqa: E402
 FULL = dict(env="fetch_push", cycles=20, episodes_per_cycle=2)
 QUICK = dict(env="fetch_reach", cycles=2, episodes_per_cycle=2)
 BATCHED = "collector.batch_episodes=true"  # a worker's episodes step together in a vector env
+ONE_ENV = "collector.batch_episodes=false"  # one env each, episode after episode (the other setups)
 
 
 def config(
     env: str, episodes: int, workers_: int, backend: str = "local", cpus: float = 1, *extra: str
 ):
+    one_env = [] if BATCHED in extra else [ONE_ENV]
     overrides = [
+        *one_env,
         *extra,
         f"ray.cpus_per_worker={cpus}",
         f"env={env}",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import os
 import random
 import signal
@@ -138,17 +139,39 @@ def prepare_run_dir(cfg: DictConfig) -> tuple[Path, dict | None]:
     saved, now = checkpoint["config"], OmegaConf.to_container(cfg, resolve=True)
     saved = _with_added_keys(saved)
     diff = [
-        f"{key}: {saved_value!r} (checkpoint) != {now_value!r} (now)"
-        for key, saved_value, now_value in _flat_diff(saved, now)
+        (key, was, is_)
+        for key, was, is_ in _flat_diff(saved, now)
         if not any(key == k or key.startswith(f"{k}.") for k in RESUMABLE_KEYS)
     ]
     if diff:
+        lines = [
+            f"{key}: {_shown(was)} (checkpoint) != {_shown(is_)} (now)" for key, was, is_ in diff
+        ]
+        as_ran = [_override(key, was) for key, was, _ in diff]  # e.g. a default changed since
+        hint = f"\nTo resume it as it ran, add: {' '.join(as_ran)}" if all(as_ran) else ""
         raise ValueError(
             f"resume={run_dir}: the config does not match the checkpoint's "
             f"({run_dir / 'config.yaml'}); "
-            f"only {', '.join(RESUMABLE_KEYS)} may change:\n  " + "\n  ".join(diff)
+            f"only {', '.join(RESUMABLE_KEYS)} may change:\n  " + "\n  ".join(lines) + hint
         )
     return run_dir, checkpoint
+
+
+_ABSENT = object()  # a key one of two configs does not have
+
+
+def _shown(value) -> str:
+    return "absent" if value is _ABSENT else repr(value)
+
+
+def _override(key: str, value) -> str | None:
+    """The Hydra override setting ``key`` back to a checkpoint's ``value`` (None: none plain)."""
+    if value is _ABSENT or isinstance(value, dict):
+        return None
+    if isinstance(value, str):
+        plain = value and all(c.isalnum() or c in "_-./:" for c in value)
+        return f"{key}={value}" if plain else f"{key}={json.dumps(value)}"
+    return f"{key}={json.dumps(value)}"  # true/false, null, numbers, lists
 
 
 # Keys added to the config after runs were saved, with the value that means what those runs
@@ -177,7 +200,7 @@ def _with_added_keys(saved: dict) -> dict:
 
 def _flat_diff(a: dict, b: dict, prefix: str = ""):
     for key in sorted(set(a) | set(b)):
-        x, y = a.get(key), b.get(key)
+        x, y = a.get(key, _ABSENT), b.get(key, _ABSENT)
         if isinstance(x, dict) and isinstance(y, dict):
             yield from _flat_diff(x, y, f"{prefix}{key}.")
         elif x != y:

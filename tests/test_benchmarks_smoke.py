@@ -286,7 +286,7 @@ def test_campaign_overhead_quick_runs_two_processes_and_writes_its_schema(tmp_pa
     assert re.fullmatch(r"family \d+ model \d+", report["machine"]["cpu_family_model"])
     assert report["procs"] == 2 and len(report["processes"]) == 2
     for process in report["processes"]:
-        arms = {"ddpg_ebp", "sac_ebp", "ddpg_ebp_sequential", "ddpg_ebp_batched", "bare"}
+        arms = {"ddpg_ebp", "sac_ebp", "ddpg_ebp_sequential", "ddpg_ebp_one_env", "bare"}
         assert set(process) == arms | {"bare_vector"}
         for record in process.values():
             phases = record["seconds_per_epoch"]
@@ -298,7 +298,7 @@ def test_campaign_overhead_quick_runs_two_processes_and_writes_its_schema(tmp_pa
         first["ddpg_ebp"]["total"] / first["bare"]["total"]
     )
     gains = {row["name"] for row in report["gains"]}
-    assert {"tensor_policy_collect_vs_sequential", "batched_collect_vs_bare"} <= gains
+    assert {"tensor_policy_collect_vs_sequential", "one_env_collect_vs_bare"} <= gains
     assert not list(tmp_path.glob("campaign_process*.json"))  # the children's files merged
 
 

@@ -266,33 +266,56 @@ def test_resume_refuses_a_checkpoint_of_the_whole_buffer_format(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "path, changed",
+    "path, meant, changed",
     [
-        (("collector", "batch_episodes"), True),
-        (("collector", "split_cycle"), True),
-        (("precision",), "bf16"),
-        (("network", "init"), "default"),
+        (("collector", "batch_episodes"), "false", "true"),
+        (("collector", "split_cycle"), "false", "true"),
+        (("precision",), "fp32", "bf16"),
+        (("network", "init"), "xavier", "default"),
     ],
 )
-def test_resume_takes_a_checkpoint_saved_before_a_key_was_added(tmp_path, path, changed):
+def test_resume_takes_a_checkpoint_saved_before_a_key_was_added(tmp_path, path, meant, changed):
     """``collector.batch_episodes``, ``collector.split_cycle``, ``precision`` and ``network.init``
-    came after runs were saved: a checkpoint without one resumes (it meant today's default), one
-    of a run that set another value still does not resume with the default."""
+    came after runs were saved: a checkpoint without one resumes with the value those runs had
+    (``meant``); one of a run that set another value does not, and the error gives the override
+    that resumes it as it ran."""
+    from omegaconf import OmegaConf
+
+    run_dir = tmp_path / "old"
+    run_dir.mkdir()
+    key = ".".join(path)
+    saved = OmegaConf.to_container(compose("env=fetch_reach", "epochs=1"), resolve=True)
+    parent = saved[path[0]] if len(path) == 2 else saved
+    del parent[path[-1]]
+    torch.save({"config": saved, "progress": {"epoch": 1}}, run_dir / "checkpoint.pt")
+    resume = compose("env=fetch_reach", f"resume={run_dir}", "epochs=2", f"{key}={meant}")
+    assert checkpoints.prepare_run_dir(resume)[0] == run_dir
+    parent[path[-1]] = {"true": True, "false": False}.get(changed, changed)
+    torch.save({"config": saved, "progress": {"epoch": 1}}, run_dir / "checkpoint.pt")
+    with pytest.raises(ValueError, match=rf"{key}: {parent[path[-1]]!r} \(checkpoint\)") as err:
+        checkpoints.prepare_run_dir(resume)
+    assert str(err.value).endswith(f"To resume it as it ran, add: {key}={changed}")
+
+
+def test_a_run_from_before_batched_episodes_became_the_default_resumes_with_the_hint(tmp_path):
+    """``collector.batch_episodes`` is true by default since 2026-12-23: a run saved without the
+    key (or with false) stepped one env, so a plain resume refuses it and says what to add."""
     from omegaconf import OmegaConf
 
     run_dir = tmp_path / "old"
     run_dir.mkdir()
     saved = OmegaConf.to_container(compose("env=fetch_reach", "epochs=1"), resolve=True)
-    parent = saved[path[0]] if len(path) == 2 else saved
-    del parent[path[-1]]
+    assert saved["collector"]["batch_episodes"] is True
+    del saved["collector"]["batch_episodes"]
+    saved["seed"] = 7
     torch.save({"config": saved, "progress": {"epoch": 1}}, run_dir / "checkpoint.pt")
-    resume = compose("env=fetch_reach", f"resume={run_dir}", "epochs=2")
-    assert checkpoints.prepare_run_dir(resume)[0] == run_dir
-    parent[path[-1]] = changed
-    torch.save({"config": saved, "progress": {"epoch": 1}}, run_dir / "checkpoint.pt")
-    key = ".".join(path)
-    with pytest.raises(ValueError, match=rf"{key}: {changed!r} \(checkpoint\)"):
-        checkpoints.prepare_run_dir(resume)
+    plain = compose("env=fetch_reach", f"resume={run_dir}", "epochs=2", "seed=7")
+    with pytest.raises(ValueError, match=r"batch_episodes: False \(checkpoint\) != True") as err:
+        checkpoints.prepare_run_dir(plain)
+    hint = str(err.value).rsplit("add: ", 1)[1]
+    assert hint == "collector.batch_episodes=false"
+    resumed = compose("env=fetch_reach", f"resume={run_dir}", "epochs=2", "seed=7", hint)
+    assert checkpoints.prepare_run_dir(resumed)[0] == run_dir
 
 
 def test_resume_may_turn_compile_on_or_off(tmp_path):

@@ -40,8 +40,9 @@ collector:
   backend: local          # local: in-process (1 worker) or MultiSyncCollector processes;
                           # ray: TorchRL's RayCollector actors (pip install -e '.[ray]'), see ray:
   utd_ratio: null         # DDPG updates per env step; null: `batches` per cycle per worker (SPEC §4)
-  batch_episodes: false   # true: each worker steps its batch's episodes together (one gymnasium vector
-                          # env, one policy call a step for all); false: one env, episode after episode
+  batch_episodes: true    # true: each worker steps its batch's episodes together (one gymnasium vector
+                          # env, one policy call a step for all; the default since 2026-12-23, runs
+                          # before it resume with =false); false: one env, episode after episode
   split_cycle: false      # true: episodes_per_cycle, eval_episodes and batches are the cycle's (the
                           # epoch's) totals, split over the workers: the one-worker schedule on
                           # num_workers processes; false: per worker, as the authors' MPI workers
