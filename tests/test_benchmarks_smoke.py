@@ -188,7 +188,7 @@ def test_training_overhead_workers_keep_the_one_worker_schedule():
 @pytest.mark.xdist_group("ray")  # it starts Ray: on the Ray tests' xdist worker (docs/testing.md)
 def test_collector_scaling_quick_writes_its_schema(tmp_path):
     script = SCRIPT.parent / "collector_scaling.py"
-    run_quick(script, tmp_path, timeout=600)
+    run_quick(script, tmp_path, timeout=1200)  # a hang guard: 105-175 s, > 600 s under load 7
     report = json.loads((tmp_path / "collector_scaling.json").read_text())
     assert report["meta"]["quick"] is True and report["meta"]["versions"]["torchrl"]
     results = report["results"]

@@ -91,7 +91,7 @@ def test_spread_workers_run_on_the_worker_nodes_with_the_learners_weights(tmp_pa
     assert records[0]["training"]["learner"] != records[1]["training"]["learner"]
 
 
-def start_and_wait_for_a_cycle(args: list[str], within: float = 300):
+def start_and_wait_for_a_cycle(args: list[str], within: float = 600):
     """Starts the recipe and returns ``(proc, output so far)`` once its first cycle is done;
     fails (killing it) if that takes longer than ``within`` seconds."""
     proc = subprocess.Popen(
@@ -122,7 +122,7 @@ def test_a_lost_node_is_named_and_the_run_resumes_on_the_nodes_left(tmp_path, cl
     try:
         lost = sorted(cluster.worker_nodes, key=lambda node: node.node_id)[0]
         cluster.remove_node(lost)
-        output = seen + proc.communicate(timeout=300)[0].decode(errors="replace")
+        output = seen + proc.communicate(timeout=600)[0].decode(errors="replace")
     finally:
         proc.kill()  # a no-op once it has exited
     assert proc.returncode == 1, output[-3000:]
