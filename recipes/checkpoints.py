@@ -168,9 +168,14 @@ def _override(key: str, value) -> str | None:
     """The Hydra override setting ``key`` back to a checkpoint's ``value`` (None: none plain)."""
     if value is _ABSENT or isinstance(value, dict):
         return None
-    if isinstance(value, str):
+    if isinstance(value, str):  # quoted unless Hydra would read it back as this same string
         plain = value and all(c.isalnum() or c in "_-./:" for c in value)
-        return f"{key}={value}" if plain else f"{key}={json.dumps(value)}"
+        if plain and value.lower() not in ("true", "false", "null", "none", "nan", "inf"):
+            try:
+                float(value)
+            except ValueError:
+                return f"{key}={value}"
+        return f"{key}={json.dumps(value)}"
     return f"{key}={json.dumps(value)}"  # true/false, null, numbers, lists
 
 

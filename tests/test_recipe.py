@@ -318,6 +318,35 @@ def test_a_run_from_before_batched_episodes_became_the_default_resumes_with_the_
     assert checkpoints.prepare_run_dir(resumed)[0] == run_dir
 
 
+@pytest.mark.parametrize(
+    "value",
+    [
+        "fp32",
+        "FetchPush-v4",
+        "/root/runs/x",
+        "1e-3",
+        "true",
+        "null",
+        "a b",
+        3,
+        0.25,
+        None,
+        False,
+        [1, 2],
+    ],
+)
+def test_the_resume_hint_reads_back_as_the_checkpoints_value(value):
+    """The override a refused resume prints parses, with Hydra's own parser, to the value the
+    checkpoint holds: strings Hydra would read as another type (``"1e-3"``, ``"true"``) or
+    split (``"a b"``) are quoted, the rest left plain."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    override = checkpoints._override("collector.backend", value)
+    parsed = OverridesParser.create().parse_override(override)
+    assert parsed.key_or_group == "collector.backend" and parsed.value() == value
+    assert checkpoints._override("collector", {"backend": "ray"}) is None  # no plain override
+
+
 def test_resume_may_turn_compile_on_or_off(tmp_path):
     """``compile`` and ``compile_mode`` change only how the same update runs: a run saved
     before they existed, or with other values, resumes with them on; ``precision`` does not."""
