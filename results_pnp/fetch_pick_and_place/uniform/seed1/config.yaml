@@ -34,7 +34,7 @@ seed: 1
 device: auto
 threads: 1
 run_dir: /root/runs/pnp/fetch_pick_and_place/uniform/seed1
-resume: null
+resume: /root/runs/pnp/fetch_pick_and_place/uniform/seed1
 compile: false
 compile_mode: default
 precision: fp32
