@@ -1,7 +1,7 @@
 """Curves and tables of the HER / HER+EBP / HER+PER comparison, from the committed logs alone.
 
     python recipes/report.py [results] [-o results] [--epochs 30 | --epochs ENV=N ...]
-        [--stats [ENV=B1,B2 ...]] [--set test|eval] [--baseline ARM]
+        [--stats [ENV=B1,B2 ...]] [--r-at S1,S2] [--set test|eval] [--baseline ARM]
 
 Reads ``results/<env>/<arm>/seed<k>/`` (written by ``recipes/experiments.py``), prints the
 tables and, with ``-o DIR``, writes per env ``DIR/<env>/curves.png`` (test success against env
@@ -13,6 +13,7 @@ compares every run over its first N epochs. ``--set eval`` scores the common eva
 (``eval/success``, the same seeded resets for every run) instead of each run's test episodes.
 ``--baseline ARM`` compares every arm with ARM instead of HER (``uniform``): the sample
 efficiency, the epoch time and P(arm > ARM), e.g. ``--baseline bare`` for the bare loop's init arm.
+``--r-at 100000,250000`` adds each arm's energy–TD-error r at those env steps to ``--stats``.
 
 Details (how each table is computed): docs/recipe.md (Experiments and report).
 """
@@ -135,12 +136,14 @@ def report_env(
     evaluation: str = "test",
     baseline: str | None = None,
     loaded: tuple[dict, list[str]] | None = None,
+    r_at: tuple[float, ...] = (),
 ) -> str:
     """The env's table (and, with ``budgets``, the rliable statistics of ``report_stats``),
     scored on the ``evaluation`` set (``SETS``), every arm against ``baseline`` (HER,
     ``uniform``, when None; an arm named but without runs here is refused); with ``out_dir``,
     also ``out_dir/<env>/`` ``report.md``, ``curves.png`` (and ``stats.png``). ``loaded``: what
-    :func:`load_runs` returned for these arguments, where the caller has read it already."""
+    :func:`load_runs` returned for these arguments, where the caller has read it already;
+    ``r_at``: the env steps of the statistics' energy–TD r table."""
     runs, left_out = loaded if loaded is not None else load_runs(env_dir, epochs, evaluation)
     last, what = SETS[evaluation]
     left = f" Left out: {', '.join(left_out)}." if left_out else ""
@@ -187,7 +190,7 @@ def report_env(
         lines.append("| " + " | ".join([LABELS.get(arm, arm), *cells]) + " |")
     text = "\n".join(lines) + "\n"
     if budgets is not None:
-        text += stats_section(runs, budgets, env_dir.name, out_dir, last, baseline)
+        text += stats_section(runs, budgets, env_dir.name, out_dir, last, baseline, r_at)
     if out_dir is not None:
         (out_dir / env_dir.name / "report.md").write_text(text)
     return text
@@ -242,7 +245,13 @@ def arm_cells(runs, curve, common, base, last_n: int) -> list[str]:
 
 
 def stats_section(
-    runs, budgets: list[float], env: str, out_dir: Path | None, last: int, baseline: str
+    runs,
+    budgets: list[float],
+    env: str,
+    out_dir: Path | None,
+    last: int,
+    baseline: str,
+    r_at: tuple[float, ...] = (),
 ) -> str:
     """The rliable statistics at ``budgets`` env steps (``report_stats``), every arm against
     ``baseline``, and its plot."""
@@ -251,7 +260,7 @@ def stats_section(
     kept, left_out = report_stats.runs_reaching(runs, max(budgets)) if budgets else (runs, [])
     n_runs = sum(len(arm_runs) for arm_runs in kept.values())
     print(f"{env}: bootstrapping {len(kept)} arms, {n_runs} runs ...", file=sys.stderr, flush=True)
-    stats = report_stats.arm_stats(kept, budgets, last=last, baseline=baseline)
+    stats = report_stats.arm_stats(kept, budgets, last=last, baseline=baseline, r_at=r_at)
     text = "\n" + report_stats.stats_markdown(stats, env)
     if baseline in runs and baseline not in kept:
         name = report_stats.LABELS.get(baseline, baseline)
@@ -295,6 +304,13 @@ def main() -> None:
         "env-step budgets per env, e.g. fetch_push=100000,150000; none given: the last common",
     )
     parser.add_argument(
+        "--r-at",
+        default="",
+        metavar="S1,S2",
+        help="with --stats: each arm's energy-TD-error r at these env steps (the runs log it "
+        "every analysis.energy_td_every epochs), e.g. 100000,250000",
+    )
+    parser.add_argument(
         "--set",
         dest="evaluation",
         choices=sorted(SETS),
@@ -319,6 +335,12 @@ def main() -> None:
         if not values:
             parser.error(f"--stats {item!r}: expected ENV=B1,B2,... (env steps)")
         budgets[env] = [float(v) for v in values.split(",")]
+    try:
+        r_at = tuple(float(v) for v in args.r_at.split(",") if v)
+    except ValueError:
+        parser.error(f"--r-at {args.r_at!r}: expected S1,S2,... (env steps)")
+    if r_at and args.stats is None:
+        parser.error("--r-at adds a table to --stats: give --stats as well")
     loaded = {d: load_runs(d, epochs.get(d.name), args.evaluation) for d in env_dirs}
     for env_dir, (runs, left_out) in loaded.items() if args.baseline else ():
         if runs and args.baseline not in runs:  # every env checked before any prints
@@ -335,6 +357,7 @@ def main() -> None:
                 args.evaluation,
                 args.baseline,
                 loaded=loaded[env_dir],
+                r_at=r_at,
             )
         )
     if out is None:

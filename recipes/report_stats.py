@@ -5,8 +5,9 @@ evaluations at or before B (10 episodes each: one evaluation is too noisy to ran
 Per budget: the IQM over runs with its 95 % stratified-bootstrap CI, and the probability of
 improvement P(arm > HER) with its CI (or P(arm > another arm): ``report.py --baseline``); per
 level (0.5, 0.9): the env steps the arm's IQM curve needs to first reach it, with a bootstrap
-CI over runs ("not reached by N" where it does not). It also draws the IQM curves with their
-CI bands and the performance profiles at the largest budget.
+CI over runs ("not reached by N" where it does not); the paper's sample efficiency against the
+baseline with a bootstrap CI; the energy–TD-error r of each arm at given env steps. It also
+draws the IQM curves with their CI bands and the performance profiles at the largest budget.
 """
 
 from __future__ import annotations
@@ -86,6 +87,31 @@ def _first_reach(curve: np.ndarray, grid: np.ndarray, level: float) -> float:
     return float(grid[hit[0]]) if hit.size else 2.0 * float(grid[-1])
 
 
+def sample_efficiency(base: np.ndarray, arm: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """``[1]``: the paper's sample efficiency of ``arm`` against ``base`` (score matrices
+    ``[runs, 1, len(grid)]``): the env steps the baseline's IQM curve needs to first reach its
+    own final IQM (at ``grid[-1]``) / the env steps the arm's IQM curve needs to reach that
+    level; 0 where the arm never does (so that bootstrap percentiles stay defined)."""
+    base_curve = iqm_per_budget(base)
+    final = base_curve[-1]
+    base_steps = grid[np.nonzero(base_curve >= final)[0][0]]
+    hit = np.nonzero(iqm_per_budget(arm) >= final)[0]
+    return np.array([base_steps / grid[hit[0]] if hit.size else 0.0])
+
+
+def energy_td_at(runs: dict[str, list[dict]], steps: list[float]) -> dict:
+    """``{arm: {step: [r of each run]}}``: each run's energy–TD-error Pearson r logged at
+    ``step`` env steps (``analysis/energy_td_r``; a run that logged none there is left out)."""
+    out: dict = {}
+    for arm, arm_runs in runs.items():
+        logged = [run["energy_td_r"] for run in arm_runs if "energy_td_r" in run]
+        out[arm] = {
+            step: [float(values[at == step][0]) for at, values in logged if np.any(at == step)]
+            for step in steps
+        }
+    return out
+
+
 def arm_stats(
     runs: dict[str, list[dict]],
     budgets: list[float],
@@ -93,10 +119,13 @@ def arm_stats(
     reps: int = REPS,
     last: int = LAST,
     baseline: str = "uniform",
+    r_at: tuple[float, ...] = (),
 ) -> dict:
     """``{arm: {"iqm": {budget: (point, low, high)}, "reach": {level: (point, low, high)},
-    "p_improve": {budget: (point, low, high)}}}``: P(arm > ``baseline``) for every arm but the
-    ``baseline`` arm (HER unless told), none where it has no runs."""
+    "p_improve": {budget: (point, low, high)}, "efficiency": (point, low, high) | None}}``:
+    P(arm > ``baseline``) and the sample efficiency against it for every arm but the
+    ``baseline`` arm (HER unless told), none where it has no runs; ``"_energy_td_r"``: the
+    runs' r at the env steps ``r_at`` (:func:`energy_td_at`)."""
     from rliable import library as rly
 
     common = min(run["steps"][-1] for arm_runs in runs.values() for run in arm_runs)
@@ -108,7 +137,7 @@ def arm_stats(
 
     np.random.seed(seed)  # rliable's bootstrap draws from numpy's global generator
     point, ci = rly.get_interval_estimates(at, iqm_per_budget, reps=reps)
-    out = {arm: {"iqm": {}, "reach": {}, "p_improve": {}} for arm in runs}
+    out = {arm: {"iqm": {}, "reach": {}, "p_improve": {}, "efficiency": None} for arm in runs}
     for arm in runs:
         for k, budget in enumerate(budgets):
             out[arm]["iqm"][budget] = (point[arm][k], ci[arm][0][k], ci[arm][1][k])
@@ -130,9 +159,28 @@ def arm_stats(
                 )
                 p_lo, p_hi = np.ravel(p_ci[key])
                 out[arm]["p_improve"][budget] = (float(np.ravel(p_point[key])[0]), p_lo, p_hi)
+            out[arm]["efficiency"] = _efficiency_ci(curves, arm, baseline, grid, budgets, reps)
     out["_grid"], out["_curves"], out["_budgets"], out["_reps"] = grid, curves, budgets, reps
     out["_last"], out["_baseline"] = last, baseline
+    out["_energy_td_r"] = energy_td_at(runs, list(r_at))
     return out
+
+
+def _efficiency_ci(curves, arm, baseline, grid, budgets, reps) -> tuple[float, float, float]:
+    """:func:`sample_efficiency` of ``arm`` against ``baseline`` over the grid up to the
+    largest budget (the baseline's final IQM is its IQM there), with its stratified-bootstrap
+    CI: (point, low, high)."""
+    from rliable import library as rly
+
+    upto = int(np.searchsorted(grid, max(budgets))) + 1
+    key = f"{arm},{baseline}"
+    pair = {key: (curves[baseline][..., :upto], curves[arm][..., :upto])}
+
+    def efficiency(base, other):
+        return sample_efficiency(base, other, grid[:upto])
+
+    point, ci = rly.get_interval_estimates(pair, efficiency, reps=reps)
+    return float(np.ravel(point[key])[0]), *np.ravel(ci[key]).tolist()
 
 
 def _fmt(value: float, last: float) -> str:
@@ -201,7 +249,45 @@ def stats_markdown(stats: dict, env: str) -> str:
                 f"{p:.2f} [{lo:.2f}, {hi:.2f}]" for p, lo, hi in stats[arm]["p_improve"].values()
             ]
             lines.append(f"| {LABELS.get(arm, arm)} | " + " | ".join(cells) + " |")
+    lines += _efficiency_lines(stats, arms, name) + _energy_td_lines(stats["_energy_td_r"])
     return "\n".join(lines) + "\n"
+
+
+def _efficiency_lines(stats: dict, arms: list[str], name: str) -> list[str]:
+    arms = [arm for arm in arms if stats[arm]["efficiency"] is not None]
+    if not arms:
+        return []
+    final_budget = max(stats["_budgets"])
+    final = stats[stats["_baseline"]]["iqm"][final_budget][0]
+    line = (
+        f"Sample efficiency as the paper defines it: env steps for {name}'s IQM to reach its "
+        f"IQM at {final_budget:.0f} ({final:.3f}) / env steps for the arm's IQM to reach it "
+        "(0 where it does not), with its 95 % stratified-bootstrap CI: "
+    )
+    if not final > 0:
+        line += "undefined while that IQM is 0; "
+    for arm in arms:
+        point, low, high = stats[arm]["efficiency"]
+        line += f"{LABELS.get(arm, arm)} {point:.2f}× [{low:.2f}, {high:.2f}]; "
+    return ["", line.rstrip("; ") + "."]
+
+
+def _energy_td_lines(r_at: dict) -> list[str]:
+    steps = next(iter(r_at.values()), {})
+    if not steps:
+        return []
+    lines = [
+        "",
+        "| energy–TD r: mean (each run) | " + " | ".join(f"@ {s:.0f}" for s in steps) + " |",
+        "|---|" + "---|" * len(steps),
+    ]
+    for arm, at in r_at.items():
+        cells = [
+            f"{np.mean(rs):.2f} ({', '.join(f'{r:.2f}' for r in rs)})" if rs else "–"
+            for rs in at.values()
+        ]
+        lines.append(f"| {LABELS.get(arm, arm)} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def plot_stats(stats: dict, env: str, path: Path) -> None:

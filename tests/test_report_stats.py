@@ -110,3 +110,65 @@ def test_the_vectorised_iqm_and_improvement_are_rliables_own_bit_for_bit():
     # by hand: x = 0.5, 0.5 against y = 0.5, 0.2, 0.9: wins 2, ties 2, losses 2 -> 3/6
     x, y = np.array([[0.5], [0.5]]), np.array([[0.5], [0.2], [0.9]])
     assert report_stats.probability_of_improvement(x, y) == 0.5
+
+
+def test_sample_efficiency_is_the_papers_measure_with_a_bootstrap_ci():
+    """Scores = the raw success (``last=1``). HER: 4 identical runs rising 0.05 an evaluation
+    to 0.4 at 8000 steps, then flat: its IQM at 10000 (its final) is 0.4, first reached at
+    8000. EBP: two runs rising 0.1 an evaluation (0.4 at 4000) and two rising 0.2 (0.4 at
+    2000); the IQM of 4 runs is the mean of the middle two, one of each: 0.15 an evaluation,
+    >= 0.4 first at 3000 -> 8000 / 3000 = 2.67. A resample with 3 or 4 of the slow runs has
+    both middle runs slow (4000: 2.0x), with 3 or 4 fast ones 2000 (4.0x); each has
+    probability 5/16 > 2.5 %, so the 95 % CI is exactly [2.0, 4.0]. PER flat at 0.3 never
+    reaches 0.4: 0. At the budget 6000 HER's final is its IQM there (0.3, first at 6000) and
+    EBP's IQM reaches 0.3 at 2000: 3.0."""
+    her = [run([0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.4, 0.4])] * 4
+    slow = run([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0])
+    fast = run([0.2, 0.4, 0.6, 0.8, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    runs = {"uniform": her, "ebp": [slow, slow, fast, fast], "per": [flat(0.3)] * 3}
+    stats = report_stats.arm_stats(runs, [5000.0, 10000.0], reps=400, last=1)
+    assert stats["uniform"]["efficiency"] is None
+    assert stats["ebp"]["efficiency"] == pytest.approx((8 / 3, 2.0, 4.0))
+    assert stats["per"]["efficiency"] == (0.0, 0.0, 0.0)
+    text = report_stats.stats_markdown(stats, "toy")
+    assert "reach its IQM at 10000 (0.400)" in text
+    assert "HER+EBP 2.67× [2.00, 4.00]; HER+PER 0.00× [0.00, 0.00]." in text
+    at_6000 = report_stats.arm_stats(runs, [6000.0], reps=50, last=1)
+    assert at_6000["ebp"]["efficiency"][0] == pytest.approx(3.0)
+
+
+def test_energy_td_r_at_given_steps_per_run():
+    """Each run's r logged at the asked step; a run that logged none there is left out, and a
+    step no run logged shows '–'."""
+    ebp = [
+        {**flat(0.5), "energy_td_r": (np.array([5000.0, 10000.0]), np.array([0.2, 0.6]))},
+        {**flat(0.5), "energy_td_r": (np.array([5000.0]), np.array([0.4]))},
+        flat(0.5),  # logged no r
+    ]
+    runs = {"uniform": [flat(0.1)], "ebp": ebp}
+    assert report_stats.energy_td_at(runs, [5000.0, 10000.0]) == {
+        "uniform": {5000.0: [], 10000.0: []},
+        "ebp": {5000.0: [0.2, 0.4], 10000.0: [0.6]},
+    }
+    stats = report_stats.arm_stats(runs, [10000.0], reps=50, r_at=(5000.0, 10000.0))
+    text = report_stats.stats_markdown(stats, "toy")
+    assert "| energy–TD r: mean (each run) | @ 5000 | @ 10000 |" in text
+    assert "| HER+EBP | 0.30 (0.20, 0.40) | 0.60 (0.60) |" in text
+    assert "| HER | – | – |" in text
+    assert "energy–TD r" not in report_stats.stats_markdown(
+        report_stats.arm_stats(runs, [10000.0], reps=50), "toy"
+    )
+
+
+def test_report_refuses_r_at_without_stats_and_names_the_argument(tmp_path):
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "recipes" / "report.py"
+    for args, expected in (
+        (["--r-at", "100000"], "--r-at adds a table to --stats"),
+        (["--stats", "--r-at", "1e5,x"], "--r-at '1e5,x': expected S1,S2"),
+    ):
+        done = subprocess.run(
+            [sys.executable, str(script), str(tmp_path), *args], capture_output=True, text=True
+        )
+        assert done.returncode == 2 and expected in done.stderr, done.stderr
