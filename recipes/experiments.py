@@ -161,17 +161,20 @@ def export(job: Job, status: str) -> None:
 
 
 def run(jobs: list[Job], parallel: int) -> int:
+    """Run the unfinished ``jobs``, ``parallel`` at a time; Ctrl-C or SIGTERM stops them (each
+    checkpoints) and starts no more. The exit code: 1 if a job crashed, else 128 + the signal
+    if stopped (130 for Ctrl-C), else 0."""
     todo = [job for job in jobs if epochs_done(job.run_dir) < job.epochs]
     for job in jobs:
         if job not in todo:
             print(f"finished: {job.name}")
             export(job, "finished")
     running: dict[str, tuple[Job, subprocess.Popen]] = {}
-    stopping = False
+    stopping = 0  # the signal that stopped the runner, once one has
 
     def stop(signum, frame):
         nonlocal stopping
-        stopping = True
+        stopping = stopping or signum
         for _, process in running.values():
             process.send_signal(signal.SIGINT)  # the recipe checkpoints on Ctrl-C
 
@@ -205,7 +208,11 @@ def run(jobs: list[Job], parallel: int) -> int:
                 f"{'crashed' if status == 'crashed' else 'stopped'}:  {name} (exit {rc}, "
                 f"{epochs_done(job.run_dir)}/{job.epochs} epochs; log {job.run_dir}.log)"
             )
-    return 1 if failures else 0
+    if failures:
+        return 1
+    # stopped: 128 + the signal, as the shell reports it, so that `experiments.py ... && next`
+    # does not go on to `next` after a Ctrl-C
+    return 128 + stopping if stopping else 0
 
 
 def epochs_per_env(envs: list[str], values: list[str]) -> dict[str, int]:

@@ -335,3 +335,55 @@ def test_report_stats_against_a_baseline_and_one_short_of_the_budget(tmp_path):
     assert "P(arm > bare" not in text.split("No P(arm")[0]
     assert "short of 4000 env steps: bare PyTorch DDPG+HER seed1 (3000)" in text
     assert "No P(arm > bare PyTorch DDPG+HER) and no sample efficiency against it" in text
+
+
+# a job that waits to be stopped and exits as the recipe does on Ctrl-C (130); the file it is
+# given says that its handler is set
+WAITING_JOB = (
+    "import signal, sys, time\n"
+    "signal.signal(signal.SIGINT, lambda *_: sys.exit(130))\n"
+    "open(sys.argv[1], 'w').close()\n"
+    "time.sleep(120)\n"
+)
+
+
+@pytest.mark.parametrize("signum", [2, 15])  # SIGINT, SIGTERM
+def test_a_stopped_runner_stops_its_jobs_starts_no_more_and_exits_non_zero(tmp_path, signum):
+    """Stopped while two of three jobs run, the runner passes Ctrl-C to both, starts none of the
+    rest and exits 128 + the signal (130, 143), so that ``experiments.py ... && next`` stops
+    there (with 0, a campaign's chain went on to its next arms)."""
+    import signal
+    import time
+
+    driver = (
+        "import sys\n"
+        f"sys.path.insert(0, {str(ROOT / 'recipes')!r})\n"
+        "import experiments\n"
+        f"experiments.command_for = lambda job: [sys.executable, '-c', {WAITING_JOB!r}, "
+        "str(job.run_dir) + '.ready']\n"
+        "jobs = [experiments.Job('fetch_reach', arm, 1, 1, "
+        f"runs=experiments.Path({str(tmp_path / 'runs')!r}), "
+        f"results=experiments.Path({str(tmp_path / 'results')!r})) "
+        "for arm in ('uniform', 'ebp', 'per')]\n"
+        "sys.exit(experiments.run(jobs, parallel=2))\n"
+    )
+    runner = subprocess.Popen(
+        [sys.executable, "-u", "-c", driver], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    )
+    started = [runner.stdout.readline() for _ in range(2)]
+    assert [line.split()[:2] for line in started] == [
+        ["start:", "fetch_reach/uniform/seed1"],
+        ["start:", "fetch_reach/ebp/seed1"],
+    ]
+    ready = [tmp_path / "runs/fetch_reach" / arm / "seed1.ready" for arm in ("uniform", "ebp")]
+    deadline = time.monotonic() + 120
+    while not all(path.exists() for path in ready) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    runner.send_signal(signal.Signals(signum))
+    rest, _ = runner.communicate(timeout=60)
+    assert runner.returncode == 128 + signum, rest
+    assert sorted(line.split()[1] for line in rest.splitlines() if line.startswith("stopped:")) == [
+        "fetch_reach/ebp/seed1",
+        "fetch_reach/uniform/seed1",
+    ]
+    assert "exit 130" in rest and "per/seed1" not in rest
