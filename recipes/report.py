@@ -276,7 +276,7 @@ def stats_section(
     return text
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -325,6 +325,20 @@ def main() -> None:
         help="the arm every other is compared with (sample efficiency, epoch time, P(arm > "
         "ARM)): uniform (HER) unless told, e.g. bare for the bare loop's init arm",
     )
+    return parser
+
+
+def _env_steps(parser, flag: str, item: str, values: str) -> list[float]:
+    """``values`` ("100000,1.5e5") as env steps, or the parser's error naming ``flag``."""
+    try:
+        return [float(v) for v in values.split(",") if v]
+    except ValueError:
+        expected = "ENV=B1,B2,..." if flag == "--stats" else "S1,S2,..."
+        parser.error(f"{flag} {item!r}: expected {expected} (env steps)")
+
+
+def main() -> None:
+    parser = _parser()
     args = parser.parse_args()
     out = args.out
     env_dirs = sorted(p for p in args.results.iterdir() if p.is_dir())
@@ -332,13 +346,10 @@ def main() -> None:
     budgets = {}
     for item in args.stats or []:
         env, _, values = item.partition("=")
-        if not values:
+        budgets[env] = _env_steps(parser, "--stats", item, values)
+        if not budgets[env]:
             parser.error(f"--stats {item!r}: expected ENV=B1,B2,... (env steps)")
-        budgets[env] = [float(v) for v in values.split(",")]
-    try:
-        r_at = tuple(float(v) for v in args.r_at.split(",") if v)
-    except ValueError:
-        parser.error(f"--r-at {args.r_at!r}: expected S1,S2,... (env steps)")
+    r_at = tuple(_env_steps(parser, "--r-at", args.r_at, args.r_at))
     if r_at and args.stats is None:
         parser.error("--r-at adds a table to --stats: give --stats as well")
     loaded = {d: load_runs(d, epochs.get(d.name), args.evaluation) for d in env_dirs}

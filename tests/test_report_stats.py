@@ -160,13 +160,17 @@ def test_energy_td_r_at_given_steps_per_run():
     )
 
 
-def test_report_refuses_r_at_without_stats_and_names_the_argument(tmp_path):
+def test_report_refuses_bad_env_steps_and_names_the_argument(tmp_path):
+    """--r-at without --stats, and env steps that are not numbers, get the parser's error
+    (exit 2) naming the flag and the form it expects, not a traceback."""
     import subprocess
 
     script = Path(__file__).resolve().parents[1] / "recipes" / "report.py"
     for args, expected in (
         (["--r-at", "100000"], "--r-at adds a table to --stats"),
         (["--stats", "--r-at", "1e5,x"], "--r-at '1e5,x': expected S1,S2"),
+        (["--stats", "push=1e5,x"], "--stats 'push=1e5,x': expected ENV=B1,B2"),
+        (["--stats", "push"], "--stats 'push': expected ENV=B1,B2"),
     ):
         done = subprocess.run(
             [sys.executable, str(script), str(tmp_path), *args], capture_output=True, text=True
