@@ -264,11 +264,12 @@ def _efficiency_lines(stats: dict, arms: list[str], name: str) -> list[str]:
         f"IQM at {final_budget:.0f} ({final:.3f}) / env steps for the arm's IQM to reach it "
         "(0 where it does not), with its 95 % stratified-bootstrap CI: "
     )
-    if not final > 0:
-        line += "undefined while that IQM is 0; "
+    if not final > 0:  # every arm "reaches" 0 at once
+        return ["", line + f"undefined while {name}'s IQM there is 0."]
     for arm in arms:
         point, low, high = stats[arm]["efficiency"]
-        line += f"{LABELS.get(arm, arm)} {point:.2f}× [{low:.2f}, {high:.2f}]; "
+        shown = "not reached" if point == 0 else f"{point:.2f}×"
+        line += f"{LABELS.get(arm, arm)} {shown} [{low:.2f}, {high:.2f}]; "
     return ["", line.rstrip("; ") + "."]
 
 

@@ -132,9 +132,13 @@ def test_sample_efficiency_is_the_papers_measure_with_a_bootstrap_ci():
     assert stats["per"]["efficiency"] == (0.0, 0.0, 0.0)
     text = report_stats.stats_markdown(stats, "toy")
     assert "reach its IQM at 10000 (0.400)" in text
-    assert "HER+EBP 2.67× [2.00, 4.00]; HER+PER 0.00× [0.00, 0.00]." in text
+    assert "HER+EBP 2.67× [2.00, 4.00]; HER+PER not reached [0.00, 0.00]." in text
     at_6000 = report_stats.arm_stats(runs, [6000.0], reps=50, last=1)
     assert at_6000["ebp"]["efficiency"][0] == pytest.approx(3.0)
+    nothing = {"uniform": [flat(0.0)] * 2, "ebp": [slow, fast]}  # HER's final is 0
+    text = report_stats.stats_markdown(report_stats.arm_stats(nothing, [10000.0], reps=50), "toy")
+    assert "(0.000) / env steps" in text and "undefined while HER's IQM there is 0." in text
+    assert "HER+EBP 1.00×" not in text
 
 
 def test_energy_td_r_at_given_steps_per_run():
