@@ -204,9 +204,11 @@ def run(jobs: list[Job], parallel: int) -> int:
             status = "crashed" if rc not in (0, 130) else "ok"
             failures += status == "crashed"
             export(job, status)
+            done = epochs_done(job.run_dir)
+            ended = "finished" if rc == 0 and done >= job.epochs else "stopped"
             print(
-                f"{'crashed' if status == 'crashed' else 'stopped'}:  {name} (exit {rc}, "
-                f"{epochs_done(job.run_dir)}/{job.epochs} epochs; log {job.run_dir}.log)"
+                f"{status if status == 'crashed' else ended}:  {name} (exit {rc}, "
+                f"{done}/{job.epochs} epochs; log {job.run_dir}.log)"
             )
     if failures:
         return 1

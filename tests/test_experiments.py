@@ -38,6 +38,7 @@ def test_runner_resumes_exports_and_report_reads_the_exports(tmp_path):
     first = experiments(tmp_path, 1)
     assert first.returncode == 0, first.stdout + first.stderr
     assert first.stdout.count("(fresh)") == 2
+    assert first.stdout.count("finished:") == 2 and "stopped:" not in first.stdout
     second = experiments(tmp_path, 2)  # one more epoch: both runs continue from checkpoints
     assert second.returncode == 0, second.stdout + second.stderr
     assert second.stdout.count("(resume)") == 2
