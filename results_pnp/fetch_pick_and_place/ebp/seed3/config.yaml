@@ -37,7 +37,7 @@ seed: 3
 device: auto
 threads: 1
 run_dir: /root/runs/pnp/fetch_pick_and_place/ebp/seed3
-resume: null
+resume: /root/runs/pnp/fetch_pick_and_place/ebp/seed3
 compile: false
 compile_mode: default
 precision: fp32
