@@ -94,9 +94,9 @@ def sample_efficiency(base: np.ndarray, arm: np.ndarray, grid: np.ndarray) -> np
     level; 0 where the arm never does (so that bootstrap percentiles stay defined)."""
     base_curve = iqm_per_budget(base)
     final = base_curve[-1]
-    base_steps = grid[np.nonzero(base_curve >= final)[0][0]]
-    hit = np.nonzero(iqm_per_budget(arm) >= final)[0]
-    return np.array([base_steps / grid[hit[0]] if hit.size else 0.0])
+    arm_steps = _first_reach(iqm_per_budget(arm), grid, final)
+    reached = arm_steps <= grid[-1]
+    return np.array([_first_reach(base_curve, grid, final) / arm_steps if reached else 0.0])
 
 
 def energy_td_at(runs: dict[str, list[dict]], steps: list[float]) -> dict:
