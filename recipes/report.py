@@ -328,13 +328,16 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _env_steps(parser, flag: str, item: str, values: str) -> list[float]:
-    """``values`` ("100000,1.5e5") as env steps, or the parser's error naming ``flag``."""
+def _env_steps(parser, flag: str, item: str, values: str, expected: str) -> list[float]:
+    """``values`` ("100000,1.5e5") as env steps, at least one, or the parser's error naming
+    ``flag`` and the ``expected`` form."""
     try:
-        return [float(v) for v in values.split(",") if v]
+        steps = [float(v) for v in values.split(",") if v]
     except ValueError:
-        expected = "ENV=B1,B2,..." if flag == "--stats" else "S1,S2,..."
+        steps = []
+    if not steps:
         parser.error(f"{flag} {item!r}: expected {expected} (env steps)")
+    return steps
 
 
 def main() -> None:
@@ -346,10 +349,10 @@ def main() -> None:
     budgets = {}
     for item in args.stats or []:
         env, _, values = item.partition("=")
-        budgets[env] = _env_steps(parser, "--stats", item, values)
-        if not budgets[env]:
-            parser.error(f"--stats {item!r}: expected ENV=B1,B2,... (env steps)")
-    r_at = tuple(_env_steps(parser, "--r-at", args.r_at, args.r_at))
+        budgets[env] = _env_steps(parser, "--stats", item, values, "ENV=B1,B2,...")
+    r_at = tuple(
+        _env_steps(parser, "--r-at", args.r_at, args.r_at, "S1,S2,...") if args.r_at else ()
+    )
     if r_at and args.stats is None:
         parser.error("--r-at adds a table to --stats: give --stats as well")
     loaded = {d: load_runs(d, epochs.get(d.name), args.evaluation) for d in env_dirs}

@@ -152,13 +152,9 @@ def arm_stats(
     if baseline in runs:
         for arm in (a for a in runs if a != baseline):
             for k, budget in enumerate(budgets):
-                key = f"{arm},{baseline}"
-                pair = {key: (at[arm][..., k], at[baseline][..., k])}
-                p_point, p_ci = rly.get_interval_estimates(
-                    pair, probability_of_improvement, reps=reps
+                out[arm]["p_improve"][budget] = _pair_interval(
+                    at[arm][..., k], at[baseline][..., k], probability_of_improvement, reps
                 )
-                p_lo, p_hi = np.ravel(p_ci[key])
-                out[arm]["p_improve"][budget] = (float(np.ravel(p_point[key])[0]), p_lo, p_hi)
             out[arm]["efficiency"] = _efficiency_ci(curves, arm, baseline, grid, budgets, reps)
     out["_grid"], out["_curves"], out["_budgets"], out["_reps"] = grid, curves, budgets, reps
     out["_last"], out["_baseline"] = last, baseline
@@ -166,21 +162,24 @@ def arm_stats(
     return out
 
 
-def _efficiency_ci(curves, arm, baseline, grid, budgets, reps) -> tuple[float, float, float]:
-    """:func:`sample_efficiency` of ``arm`` against ``baseline`` over the grid up to the
-    largest budget (the baseline's final IQM is its IQM there), with its stratified-bootstrap
-    CI: (point, low, high)."""
+def _pair_interval(x, y, func, reps) -> tuple[float, float, float]:
+    """``func(x, y)`` of two score arrays with its stratified-bootstrap CI (rliable resamples
+    the runs of each apart): (point, low, high)."""
     from rliable import library as rly
 
+    point, ci = rly.get_interval_estimates({"pair": (x, y)}, func, reps=reps)
+    return float(np.ravel(point["pair"])[0]), *map(float, np.ravel(ci["pair"]))
+
+
+def _efficiency_ci(curves, arm, baseline, grid, budgets, reps) -> tuple[float, float, float]:
+    """:func:`sample_efficiency` of ``arm`` against ``baseline`` over the grid up to the
+    largest budget (the baseline's final IQM is its IQM there), with its CI."""
     upto = int(np.searchsorted(grid, max(budgets))) + 1
-    key = f"{arm},{baseline}"
-    pair = {key: (curves[baseline][..., :upto], curves[arm][..., :upto])}
 
     def efficiency(base, other):
         return sample_efficiency(base, other, grid[:upto])
 
-    point, ci = rly.get_interval_estimates(pair, efficiency, reps=reps)
-    return float(np.ravel(point[key])[0]), *np.ravel(ci[key]).tolist()
+    return _pair_interval(curves[baseline][..., :upto], curves[arm][..., :upto], efficiency, reps)
 
 
 def _fmt(value: float, last: float) -> str:
