@@ -32,7 +32,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from experiments import epochs_per_env  # noqa: E402
 from plot import read_scalar  # noqa: E402
-from report_stats import LABELS  # noqa: E402  (numpy only; rliable is imported on use)
+from report_stats import LABELS, reaches  # noqa: E402  (numpy only; rliable is imported on use)
 
 ARMS = ("uniform", "ebp", "per")
 # --set: the success the tables score (``<set>/success``, ``<set>/success_at_reset``), the
@@ -110,7 +110,7 @@ def mean_curve(runs: list[dict], last_step: float) -> tuple[np.ndarray, np.ndarr
 
 
 def steps_to_reach(grid: np.ndarray, curve: np.ndarray, level: float) -> float:
-    reached = np.nonzero(curve >= level)[0]
+    reached = np.nonzero(reaches(curve, level))[0]
     return float(grid[reached[0]]) if reached.size else float("nan")
 
 
@@ -160,10 +160,9 @@ def report_env(
     if out_dir is not None:
         (out_dir / env_dir.name).mkdir(parents=True, exist_ok=True)
         plot_curves(curves, runs, env_dir.name, out_dir / env_dir.name / "curves.png")
-    base = curves.get(baseline)
-    base_final = base[1][-1] if base is not None else float("nan")
-    base_steps = steps_to_reach(base[0], base[1], base_final) if base is not None else float("nan")
-    base_epoch = np.mean([np.median(r["epoch_s"]) for r in runs[baseline]]) if base else np.nan
+    base_epoch = (
+        np.mean([np.median(r["epoch_s"]) for r in runs[baseline]]) if baseline in runs else np.nan
+    )
     algos = sorted({run["algo"] for arm in arms for run in runs[arm]})
     if len(algos) > 1:
         raise SystemExit(
@@ -174,9 +173,9 @@ def report_env(
         "",
         f"Scored on {what}.{left}",
         "",
-        f"Equal env steps = {common:.0f}. Sample efficiency = env steps for {base_name} to reach "
-        f"its final success ({base_final:.3f}) / env steps for the arm to reach it"
-        + (" (undefined while that is 0)." if not base_final > 0 else "."),
+        f"Equal env steps = {common:.0f}. Sample efficiency = env steps for {base_name}'s mean "
+        "curve to reach its success at the last env step both arms have (shown as success @ "
+        "step) / env steps for the arm's mean curve to reach it (– while that success is 0).",
         "",
         f"| arm | seeds (status) | final success | success, last {last} evaluations | "
         f"starting solved, last {last} | best success | success @ equal steps | "
@@ -184,9 +183,8 @@ def report_env(
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for arm in arms:
-        cells = arm_cells(
-            runs[arm], curves[arm], common, (base_final, base_steps, base_epoch), last
-        )
+        efficiency = efficiency_cell(runs[baseline], runs[arm]) if baseline in runs else "–"
+        cells = arm_cells(runs[arm], curves[arm], common, efficiency, base_epoch, last)
         lines.append("| " + " | ".join([LABELS.get(arm, arm), *cells]) + " |")
     text = "\n".join(lines) + "\n"
     if budgets is not None:
@@ -207,21 +205,30 @@ def missing_baseline(env_dir: Path, baseline: str, runs: dict, left_out: list, w
     )
 
 
-def arm_cells(runs, curve, common, base, last_n: int) -> list[str]:
-    """The table's cells of one arm (its ``runs`` and mean ``curve``), after its label;
-    ``base``: the baseline's (HER's) final success, its steps to reach it and its s/epoch."""
+def efficiency_cell(base_runs: list[dict], arm_runs: list[dict]) -> str:
+    """The table's sample efficiency of an arm against the baseline, on both mean curves up to
+    the last env step both arms' runs have, so that the baseline's final success and the
+    arm's steps to it come from the same horizon (an arm's partial run cuts only its pairs)."""
+    horizon = min(run["steps"][-1] for run in (*base_runs, *arm_runs))
+    grid, base, _ = mean_curve(base_runs, horizon)
+    final = base[-1]
+    if not final > 0:
+        return "–"
+    arm_grid, arm, _ = mean_curve(arm_runs, horizon)
+    reach = steps_to_reach(arm_grid, arm, final)
+    level = f"({final:.3f} @ {horizon:.0f})"
+    if np.isnan(reach):
+        return f"not reached {level}"
+    return f"{steps_to_reach(grid, base, final) / reach:.2f}× {level}"
+
+
+def arm_cells(runs, curve, common, efficiency: str, base_epoch, last_n: int) -> list[str]:
+    """The table's cells of one arm (its ``runs`` and mean ``curve``), after its label, with
+    its ``efficiency`` cell; ``base_epoch``: the baseline's (HER's) s/epoch."""
     grid, mean, std = curve
-    base_final, base_steps, base_epoch = base
     best = np.mean([run["success"].max() for run in runs])
     last = [run["success"][-last_n:].mean() for run in runs]
     at_common = [np.interp(common, run["steps"], run["success"]) for run in runs]
-    reach = steps_to_reach(grid, mean, base_final)
-    if not base_final > 0:
-        efficiency = "–"
-    elif np.isnan(reach):
-        efficiency = "not reached"
-    else:
-        efficiency = f"{base_steps / reach:.2f}×"
     epoch_s = np.mean([np.median(run["epoch_s"]) for run in runs])
     statuses = ", ".join(f"{run['seed']} {run['status']}" for run in runs)
     r_values = [run["energy_td_r"][1] for run in runs if "energy_td_r" in run]

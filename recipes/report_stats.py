@@ -19,6 +19,9 @@ import numpy as np
 LAST = 5  # evaluations averaged into a score
 LEVELS = (0.5, 0.9)
 REPS = 2000  # bootstrap resamples
+# an IQM is a mean of success rates, so a level can be met to within rounding only
+# ((0.84 + 0.96) / 2 = 0.8999999999999999): a level counts as reached within this
+TIE = 1e-9
 # the arms of recipes/experiments.py, and benchmarks/bare_ddpg_her.py run as a learner
 LABELS = {
     "uniform": "HER",
@@ -80,10 +83,15 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
     return u / (x.size * y.size)
 
 
+def reaches(curve: np.ndarray, level: float) -> np.ndarray:
+    """Where ``curve`` is at ``level`` or above, to within rounding (``TIE``)."""
+    return curve >= level - TIE
+
+
 def _first_reach(curve: np.ndarray, grid: np.ndarray, level: float) -> float:
-    """The first budget of ``grid`` where ``curve`` >= ``level``; ``2 × grid[-1]`` (a finite
-    "not reached", so that bootstrap percentiles stay defined) where it never is."""
-    hit = np.nonzero(curve >= level)[0]
+    """The first budget of ``grid`` where ``curve`` reaches ``level``; ``2 × grid[-1]`` (a
+    finite "not reached", so that bootstrap percentiles stay defined) where it never does."""
+    hit = np.nonzero(reaches(curve, level))[0]
     return float(grid[hit[0]]) if hit.size else 2.0 * float(grid[-1])
 
 
@@ -133,7 +141,11 @@ def arm_stats(
     grid = grid[grid <= common]
     budgets = [b for b in budgets if b <= common] or [common]
     curves = {arm: score_matrix(arm_runs, grid, last) for arm, arm_runs in runs.items()}
-    at = {arm: curves[arm][:, :, np.searchsorted(grid, budgets)] for arm in runs}
+    # scored at the budgets themselves: a budget between two evaluations takes the earlier one
+    at = {
+        arm: score_matrix(arm_runs, np.asarray(budgets, float), last)
+        for arm, arm_runs in runs.items()
+    }
 
     np.random.seed(seed)  # rliable's bootstrap draws from numpy's global generator
     point, ci = rly.get_interval_estimates(at, iqm_per_budget, reps=reps)
@@ -146,40 +158,70 @@ def arm_stats(
         def reach(scores, level=level):
             return np.array([_first_reach(iqm_per_budget(scores), grid, level)])
 
-        r_point, r_ci = rly.get_interval_estimates(curves, reach, reps=reps)
         for arm in runs:
-            out[arm]["reach"][level] = (r_point[arm][0], r_ci[arm][0][0], r_ci[arm][1][0])
+            out[arm]["reach"][level] = _runs_interval(curves[arm], reach, reps)
     if baseline in runs:
         for arm in (a for a in runs if a != baseline):
             for k, budget in enumerate(budgets):
                 out[arm]["p_improve"][budget] = _pair_interval(
                     at[arm][..., k], at[baseline][..., k], probability_of_improvement, reps
                 )
-            out[arm]["efficiency"] = _efficiency_ci(curves, arm, baseline, grid, budgets, reps)
+            out[arm]["efficiency"] = _efficiency_ci(
+                runs, arm, baseline, grid, max(budgets), last, reps
+            )
     out["_grid"], out["_curves"], out["_budgets"], out["_reps"] = grid, curves, budgets, reps
     out["_last"], out["_baseline"] = last, baseline
     out["_energy_td_r"] = energy_td_at(runs, list(r_at))
     return out
 
 
-def _pair_interval(x, y, func, reps) -> tuple[float, float, float]:
-    """``func(x, y)`` of two score arrays with its stratified-bootstrap CI (rliable resamples
-    the runs of each apart): (point, low, high)."""
+def _rows(scores: np.ndarray) -> np.ndarray:
+    """``[runs, 1]``: the run indices of ``scores``, as the array rliable resamples."""
+    return np.arange(len(scores), dtype=float)[:, None]
+
+
+def _take(scores: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The runs of ``scores`` that a resample of :func:`_rows` drew, each run whole."""
+    return scores[rows[:, 0].astype(int)]
+
+
+def _runs_interval(scores, func, reps) -> tuple[float, float, float]:
+    """``func(scores)`` with its bootstrap CI over runs: (point, low, high). Whole runs are
+    resampled (their indices go through rliable): rliable's bootstrap of a ``[runs, 1,
+    budgets]`` matrix draws a run for every budget apart, which is right for a statistic at
+    one budget but makes a curve of pieces of several runs."""
     from rliable import library as rly
 
-    point, ci = rly.get_interval_estimates({"pair": (x, y)}, func, reps=reps)
+    def of_rows(rows):
+        return func(_take(scores, rows))
+
+    point, ci = rly.get_interval_estimates({"arm": _rows(scores)}, of_rows, reps=reps)
+    return float(np.ravel(point["arm"])[0]), *map(float, np.ravel(ci["arm"]))
+
+
+def _pair_interval(x, y, func, reps) -> tuple[float, float, float]:
+    """``func(x, y)`` of two score arrays with its stratified-bootstrap CI (the whole runs of
+    each resampled apart, as in :func:`_runs_interval`): (point, low, high)."""
+    from rliable import library as rly
+
+    def of_rows(x_rows, y_rows):
+        return func(_take(x, x_rows), _take(y, y_rows))
+
+    pair = {"pair": (_rows(x), _rows(y))}
+    point, ci = rly.get_interval_estimates(pair, of_rows, reps=reps)
     return float(np.ravel(point["pair"])[0]), *map(float, np.ravel(ci["pair"]))
 
 
-def _efficiency_ci(curves, arm, baseline, grid, budgets, reps) -> tuple[float, float, float]:
-    """:func:`sample_efficiency` of ``arm`` against ``baseline`` over the grid up to the
-    largest budget (the baseline's final IQM is its IQM there), with its CI."""
-    upto = int(np.searchsorted(grid, max(budgets))) + 1
+def _efficiency_ci(runs, arm, baseline, grid, budget, last, reps) -> tuple[float, float, float]:
+    """:func:`sample_efficiency` of ``arm`` against ``baseline`` on the curves up to
+    ``budget`` (the baseline's final IQM is its IQM there), with its CI."""
+    upto = np.union1d(grid[grid <= budget], [budget])
 
     def efficiency(base, other):
-        return sample_efficiency(base, other, grid[:upto])
+        return sample_efficiency(base, other, upto)
 
-    return _pair_interval(curves[baseline][..., :upto], curves[arm][..., :upto], efficiency, reps)
+    base, other = (score_matrix(runs[a], upto, last) for a in (baseline, arm))
+    return _pair_interval(base, other, efficiency, reps)
 
 
 def _fmt(value: float, last: float) -> str:
@@ -215,11 +257,8 @@ def stats_markdown(stats: dict, env: str) -> str:
         cells = [f"{p:.3f} [{lo:.3f}, {hi:.3f}]" for p, lo, hi in stats[arm]["iqm"].values()]
         for p, lo, hi in stats[arm]["reach"].values():
             last = float(grid[-1])
-            cells.append(
-                f"not reached by {last:.0f}"
-                if p > last
-                else f"{_fmt(p, last)} [{_fmt(lo, last)}, {_fmt(hi, last)}]"
-            )
+            shown = f"not reached by {last:.0f}" if p > last else _fmt(p, last)
+            cells.append(f"{shown} [{_fmt(lo, last)}, {_fmt(hi, last)}]")
         lines.append(
             f"| {LABELS.get(arm, arm)} ({len(stats['_curves'][arm])} runs) | "
             + " | ".join(cells)
@@ -267,8 +306,8 @@ def _efficiency_lines(stats: dict, arms: list[str], name: str) -> list[str]:
         return ["", line + f"undefined while {name}'s IQM there is 0."]
     for arm in arms:
         point, low, high = stats[arm]["efficiency"]
-        shown = "not reached" if point == 0 else f"{point:.2f}×"
-        line += f"{LABELS.get(arm, arm)} {shown} [{low:.2f}, {high:.2f}]; "
+        shown = [f"{v:.2f}×" if v > 0 else "not reached" for v in (point, low, high)]
+        line += f"{LABELS.get(arm, arm)} {shown[0]} [{shown[1]}, {shown[2]}]; "
     return ["", line.rstrip("; ") + "."]
 
 

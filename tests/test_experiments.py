@@ -142,8 +142,11 @@ def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tm
 
     fake_run(results, "uniform", 1, [0.0, 0.0, 0.5])  # HER reaches its final 0.5 at 3000 steps
     rows = report("--epochs", "3")
-    assert rows["| HER"][7] == "1.00×" and rows["| HER+EBP"][7] == "1.50×"  # at 2000 steps
-    assert rows["| HER+PER"][7] == "1.50×"
+    assert rows["| HER"][7] == "1.00× (0.500 @ 3000)"
+    assert rows["| HER+EBP"][7] == "1.50× (0.500 @ 3000)"  # EBP reaches 0.5 at 2000 steps
+    # PER's run ends at 2000 steps, where HER's success is still 0: no ratio against HER's
+    # success at 3000, which PER's runs could not have been measured against
+    assert rows["| HER+PER"][7] == "–"
 
 
 def test_epochs_may_be_given_per_env():
@@ -278,7 +281,7 @@ def test_report_scores_the_common_evaluation_set_on_request_and_names_runs_witho
 
 def test_report_compares_every_arm_with_the_baseline_arm_on_request(tmp_path):
     """``--baseline bare``: the sample efficiency is the steps the bare arm needs to reach its
-    own final success (0.5, first at 2000) over each arm's (EBP 1000: 2.00×; HER 3000: 0.67×),
+    own success at 3000 (0.5, first at 2000) over each arm's (EBP 1000: 2.00×; HER 3000: 0.67×),
     named in the text and the header; an arm the env has no runs of is refused by name."""
     results = tmp_path / "results"
     fake_run(results, "uniform", 1, [0.0, 0.0, 0.5], epoch_s=12.0)
@@ -291,15 +294,17 @@ def test_report_compares_every_arm_with_the_baseline_arm_on_request(tmp_path):
 
     out = report("--baseline", "bare")
     assert out.returncode == 0, out.stderr
-    assert "env steps for bare PyTorch DDPG+HER to reach its final success (0.500)" in out.stdout
+    assert "env steps for bare PyTorch DDPG+HER's mean curve to reach its success" in out.stdout
     assert "| sample efficiency vs bare PyTorch DDPG+HER | s / epoch |" in out.stdout
     rows = {line.split(" | ")[0]: line.split(" | ") for line in out.stdout.splitlines()}
-    assert rows["| bare PyTorch DDPG+HER"][7] == "1.00×"
-    assert rows["| HER+EBP"][7] == "2.00×" and rows["| HER"][7] == "0.67×"
+    assert rows["| bare PyTorch DDPG+HER"][7] == "1.00× (0.500 @ 3000)"
+    assert rows["| HER+EBP"][7] == "2.00× (0.500 @ 3000)"
+    assert rows["| HER"][7] == "0.67× (0.500 @ 3000)"
     # s / epoch 12, 8, 10: the epoch time against the bare arm's 8 s
     assert rows["| HER"][9] == "1.50×" and rows["| HER+EBP"][9] == "1.25×"
     default = {line.split(" | ")[0]: line.split(" | ") for line in report().stdout.splitlines()}
-    assert default["| HER+EBP"][7] == "3.00×" and default["| bare PyTorch DDPG+HER"][7] == "1.50×"
+    assert default["| HER+EBP"][7] == "3.00× (0.500 @ 3000)"
+    assert default["| bare PyTorch DDPG+HER"][7] == "1.50× (0.500 @ 3000)"
     assert default["| bare PyTorch DDPG+HER"][9] == "0.67×"  # against HER's 12 s
     refused = report("--baseline", "per")
     assert refused.returncode != 0 and refused.stdout == ""  # refused before any env is printed

@@ -132,13 +132,59 @@ def test_sample_efficiency_is_the_papers_measure_with_a_bootstrap_ci():
     assert stats["per"]["efficiency"] == (0.0, 0.0, 0.0)
     text = report_stats.stats_markdown(stats, "toy")
     assert "reach its IQM at 10000 (0.400)" in text
-    assert "HER+EBP 2.67× [2.00, 4.00]; HER+PER not reached [0.00, 0.00]." in text
+    assert "HER+EBP 2.67× [2.00×, 4.00×]; HER+PER not reached [not reached, not reached]." in text
     at_6000 = report_stats.arm_stats(runs, [6000.0], reps=50, last=1)
     assert at_6000["ebp"]["efficiency"][0] == pytest.approx(3.0)
     nothing = {"uniform": [flat(0.0)] * 2, "ebp": [slow, fast]}  # HER's final is 0
     text = report_stats.stats_markdown(report_stats.arm_stats(nothing, [10000.0], reps=50), "toy")
     assert "(0.000) / env steps" in text and "undefined while HER's IQM there is 0." in text
     assert "HER+EBP 1.00×" not in text
+
+
+def test_curve_statistics_resample_whole_runs_and_budgets_take_no_later_evaluation():
+    """Two runs an arm, 5 evaluations 1000 steps apart, scores = the raw success (``last=1``);
+    the IQM of 2 runs is their mean. HER h1 = .1 .2 .3 .4 .4, h2 = 0 .1 .2 .2 .2; EBP e1 = .2 .4
+    .6 .8 1, e2 = 0 .1 .2 .3 .4. A resample of whole runs is one of 3 per arm (hh 1/4, mixed
+    1/2): HER's final (at 5000) and its first step there are h1h1 0.4 @ 4000, mixed 0.3 @ 4000,
+    h2h2 0.2 @ 3000; EBP's steps to those levels: e1e1 2000 / 2000 / 1000, mixed 3000 / 3000 /
+    2000, e2e2 5000 / 4000 / 3000. The 9 ratios run from 0.8 (h1h1, e2e2) to 3.0 (h2h2, e1e1),
+    each 1/16 > 2.5 %: the CI is exactly [0.8, 3.0] around the point 4000 / 3000. (Mixed HER
+    reaches its final 0.3 = (0.4 + 0.2) / 2 = 0.30000000000000004 at 4000, where e2e2 is 0.3:
+    that is reached, 1.0, not 0.8.) A budget of 3500 scores the evaluations at 3000, not 4000."""
+    grid = np.arange(1, 6) * 1000.0
+
+    def run5(success):
+        return {"steps": grid, "success": np.asarray(success, dtype=float)}
+
+    her = [run5([0.1, 0.2, 0.3, 0.4, 0.4]), run5([0.0, 0.1, 0.2, 0.2, 0.2])]
+    ebp = [run5([0.2, 0.4, 0.6, 0.8, 1.0]), run5([0.0, 0.1, 0.2, 0.3, 0.4])]
+    stats = report_stats.arm_stats(
+        {"uniform": her, "ebp": ebp}, [3500.0, 5000.0], reps=1000, last=1
+    )
+    assert stats["ebp"]["efficiency"] == pytest.approx((4 / 3, 0.8, 3.0))
+    assert stats["ebp"]["iqm"][3500.0][0] == pytest.approx(0.4)  # (0.6 + 0.2) / 2, at 3000
+    assert stats["uniform"]["iqm"][3500.0][0] == pytest.approx(0.25)
+    # EBP's IQM reaches 0.5 at 4000 (0.55); resamples: e1e1 at 3000, e2e2 never (2 × 5000)
+    assert stats["ebp"]["reach"][0.5] == pytest.approx((4000.0, 3000.0, 10000.0))
+    # every resample of a curve statistic is made of whole runs: each run here is 2x its
+    # first value at its second budget, which a curve pieced from two runs is not
+    whole = np.array([[[1.0, 2.0, 3.0]], [[10.0, 20.0, 30.0]], [[5.0, 10.0, 0.0]]])
+
+    def doubled(scores):
+        return np.array([float(np.all(scores[:, 0, 1] == 2 * scores[:, 0, 0]))])
+
+    assert report_stats._runs_interval(whole, doubled, 200) == (1.0, 1.0, 1.0)
+    # up to a budget of 3500 HER's final is its IQM at 3000, 0.25 (first there); EBP's IQM
+    # reaches 0.25 at 2000: 1.5 (the curves up to 4000 would give 0.3 @ 4000 / 3000)
+    at_3500 = report_stats.arm_stats({"uniform": her, "ebp": ebp}, [3500.0], reps=50, last=1)
+    assert at_3500["ebp"]["efficiency"][0] == pytest.approx(1.5)
+
+
+def test_a_level_met_to_within_rounding_is_reached():
+    """Runs of 0.84 and 0.96 have an IQM of 0.8999999999999999: IQM 0.9 is reached there."""
+    curve = report_stats.iqm_per_budget(np.array([[[0.5, 0.84]], [[0.5, 0.96]]]))
+    assert curve[1] != 0.9  # the rounding this is about
+    assert report_stats._first_reach(curve, np.array([1000.0, 2000.0]), 0.9) == 2000.0
 
 
 def test_energy_td_r_at_given_steps_per_run():
