@@ -346,7 +346,9 @@ def plot_stats(stats: dict, env: str, path: Path) -> None:
     left.set(xlabel="env steps", ylabel="IQM test success", ylim=(-0.02, 1.02), title=env)
     left.grid(alpha=0.3)
     left.legend()
-    last = {arm: curves[arm][:, :, -1] for arm in arms}
+    # the scores at the largest budget: the last grid step at or before it
+    k = int(np.searchsorted(grid, max(stats["_budgets"]), side="right")) - 1
+    last = {arm: curves[arm][:, :, k] for arm in arms}
     taus = np.linspace(0.0, 1.0, 41)
     profiles, profile_cis = rly.create_performance_profile(last, taus, reps=500)
     for arm in arms:
@@ -355,7 +357,7 @@ def plot_stats(stats: dict, env: str, path: Path) -> None:
     right.set(
         xlabel="test success τ",
         ylabel="fraction of runs with score > τ",
-        title=f"performance profile @ {grid[-1]:.0f} steps",
+        title=f"performance profile @ {max(stats['_budgets']):.0f} steps",
     )
     right.grid(alpha=0.3)
     fig.tight_layout()
