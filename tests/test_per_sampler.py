@@ -11,6 +11,7 @@ import pytest
 import torch
 from conftest import chi2
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import PrioritizedSampler
 
 import torchrl_ebp.per
 from torchrl_ebp import HERPrioritizedSampler, HindsightPERSampler
@@ -234,3 +235,40 @@ def test_a_state_dict_of_another_capacity_is_refused_naming_both(make_frames, re
     with pytest.raises(RuntimeError, match=re.escape(message)):
         sampler.load_state_dict(small.sampler.state_dict())
     assert _tree(rb, 12) == [2.0] * 8 + [0.0] * 4
+
+
+@pytest.mark.parametrize("how", ["dumps", "state_dict"])
+def test_priorities_loaded_before_the_trees_move_to_the_storages_device_are_kept(
+    make_frames, reward_fn, how, tmp_path, monkeypatch
+):
+    """TorchRL moves the trees to a CUDA storage's device at the first write by making new,
+    empty ones; a resumed run loads its priorities before that write. Stood in for on the CPU
+    by a storage whose tree device is ``cpu:0`` (!= the trees' ``cpu``, the same branch). α = 1,
+    eps = 0, capacity 12: |δ| = 3 for episode 0 (slots 0-3) and 0.5 for episode 1 (4-7), then
+    episode 2 (8-11) enters at the max priority 3, in the run and in its resumed copy alike
+    (without the carry-over the copy held 0 for slots 0-7 and 1 for 8-11)."""
+    monkeypatch.setattr(
+        PrioritizedSampler,
+        "_tree_device_from_storage",
+        lambda self, storage: None if storage is None else torch.device("cpu:0"),
+    )
+
+    def make():
+        sampler = HindsightPERSampler(reward_fn, max_capacity=12, alpha=1.0, beta=0.5, eps=0.0)
+        return _rb(sampler, 12)
+
+    rb = make()
+    rb.extend(make_frames([[4, 4]]))
+    rb.update_priority(torch.arange(8), torch.tensor([3.0] * 4 + [0.5] * 4))
+    resumed = make()
+    if how == "dumps":
+        rb.dumps(tmp_path)
+        resumed.loads(tmp_path)
+    else:
+        resumed.load_state_dict(rb.state_dict())
+    for buffer in (rb, resumed):
+        buffer.extend(make_frames([[4]], first_id=2))
+        assert _tree(buffer, 12) == [3.0] * 4 + [0.5] * 4 + [3.0] * 4
+        assert buffer.sampler._min_tree.query(0, 12) == 0.5
+    assert resumed.sampler.device == torch.device("cpu:0")  # moved once, then left be
+    assert set(resumed.sample(256)["index"].tolist()) == set(range(12))

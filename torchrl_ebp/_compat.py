@@ -25,7 +25,11 @@ PRIORITIZED_PRIVATES = {
     "_min_tree": "p_min of the importance weights",
     "_max_priority": "the priority a completed trajectory enters with",
     "_max_capacity": "checked against the storage: the C++ trees do not check bounds",
-    "_maybe_init_from_storage": "sizes the trees from the storage at the first write",
+    "_maybe_init_from_storage": "sizes the trees from the storage at the first write; "
+    "overridden: a move to the storage's device keeps the priorities",
+    "_tree_device_from_storage": "the device the trees belong on (a CUDA storage's, else None)",
+    "_device": "the trees' device, set when they move to the storage's",
+    "_init": "makes new, empty trees in the sampler's dtype on its device",
     "_alpha": "the priority exponent",
     "_eps": "added to every |delta|",
     "_beta": "the importance-weight exponent (set through .beta)",

@@ -207,15 +207,30 @@ class HindsightPERSampler(_Hindsight, PrioritizedSampler):
         # a tree is indexed on its own device (the C++ trees read the index's memory directly)
         every = torch.arange(self._max_capacity, device=_tree_device(self._sum_tree))
         if torch.as_tensor(self._sum_tree[every[:2]]).dtype != self.dtype:
-            sums = torch.as_tensor(self._sum_tree[every], dtype=torch.float64).cpu()
-            mins = torch.as_tensor(self._min_tree[every], dtype=torch.float64).cpu()
-            max_priority = self._max_priority
-            self._init()  # new trees in this sampler's dtype
-            every = every.to(_tree_device(self._sum_tree))
-            self._sum_tree[every] = sums.to(every.device, self.dtype)
-            self._min_tree[every] = mins.to(every.device, self.dtype)
-            self._max_priority = max_priority
+            self._rebuild_trees()  # new trees in this sampler's dtype
         self._load_hindsight_state(state_dict)
+
+    def _maybe_init_from_storage(self, storage: Storage | None) -> None:
+        # TorchRL's own moves the trees to a CUDA storage's device by making new, empty ones:
+        # priorities loaded (resume) or written before the first write to that storage would
+        # be lost, so the new trees take the old ones' values
+        device = self._tree_device_from_storage(storage)
+        if device is not None and device != self.device:
+            self._device = device
+            self._rebuild_trees()
+
+    def _rebuild_trees(self) -> None:
+        """New trees (TorchRL's ``_init``: this sampler's dtype, on ``self._device``) that hold
+        the priorities, minima and max priority of the old ones."""
+        every = torch.arange(self._max_capacity, device=_tree_device(self._sum_tree))
+        sums = torch.as_tensor(self._sum_tree[every], dtype=torch.float64).cpu()
+        mins = torch.as_tensor(self._min_tree[every], dtype=torch.float64).cpu()
+        max_priority = self._max_priority
+        self._init()
+        every = every.to(_tree_device(self._sum_tree))
+        self._sum_tree[every] = sums.to(every.device, self.dtype)
+        self._min_tree[every] = mins.to(every.device, self.dtype)
+        self._max_priority = max_priority
 
     def dumps(self, path) -> None:
         path = Path(path).absolute()
