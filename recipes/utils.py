@@ -313,6 +313,23 @@ _CONFIG_RANGES = {  # key: (predicate, what it expects)
 }
 
 
+_SAMPLER_RANGES = {  # the keys of each sampler preset (config/sampler/)
+    "uniform": {},
+    "ebp": {
+        "sampler.alpha": _real_in(0, math.inf),
+        "sampler.eps": _real_in(0, math.inf),
+        "sampler.rank_based": (lambda v: isinstance(v, bool), "true or false"),
+    },
+    "per": {
+        "sampler.alpha": _real_in(0, math.inf),
+        "sampler.beta_init": _FRACTION,
+        "sampler.beta_final": _FRACTION,
+        # p = (|δ| + eps)^α: with eps = 0 a transition of |δ| = 0 is never drawn again
+        "sampler.eps": _POSITIVE,
+    },
+}
+
+
 _ALGO_RANGES = {  # the keys of each algo preset (config/algo/)
     "ddpg": {},
     "td3": {
@@ -336,12 +353,16 @@ _ALGO_RANGES = {  # the keys of each algo preset (config/algo/)
 
 
 def check_config(cfg: DictConfig) -> None:
-    """The schedule, HER, optimiser, exploration, normaliser and algo keys, checked before any
-    work: a bad value raises ``ValueError`` naming the key and its allowed range."""
+    """The schedule, HER, optimiser, exploration, normaliser, sampler and algo keys, checked
+    before any work: a bad value raises ``ValueError`` naming the key and its allowed range."""
     algo = OmegaConf.select(cfg, "algo.name")
     if algo not in _ALGO_RANGES:
         raise ValueError(f"algo.name={algo!r}: expected one of {presets('algo')}.")
-    for key, (valid, expected) in {**_CONFIG_RANGES, **_ALGO_RANGES[algo]}.items():
+    sampler = OmegaConf.select(cfg, "sampler.name")
+    if sampler not in _SAMPLER_RANGES:
+        raise ValueError(f"sampler.name={sampler!r}: expected one of {presets('sampler')}.")
+    ranges = {**_CONFIG_RANGES, **_ALGO_RANGES[algo], **_SAMPLER_RANGES[sampler]}
+    for key, (valid, expected) in ranges.items():
         value = OmegaConf.select(cfg, key)
         if not valid(value):
             raise ValueError(f"{key}={value!r}: expected {expected}.")

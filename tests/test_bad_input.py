@@ -237,11 +237,19 @@ def _compose(*overrides):
         ("seed=1.5", "seed=1.5: expected an int >= 0"),
         ("network.hidden=[256,0]", r"network.hidden=\[256, 0\]: expected a list of ints"),
         ("network.init=glorot", "network.init='glorot': expected one of xavier, default"),
+        (
+            "sampler=per sampler.beta_init=1.5",
+            r"sampler.beta_init=1.5: expected a number in \[0, 1\]",
+        ),
+        ("sampler=per sampler.eps=0", "sampler.eps=0: expected a finite number > 0"),
+        ("sampler=per sampler.alpha=-0.6", "sampler.alpha=-0.6: expected a finite number >= 0"),
+        ("sampler=ebp sampler.eps=-1", "sampler.eps=-1: expected a finite number >= 0"),
+        ("sampler=ebp sampler.rank_based=1", "sampler.rank_based=1: expected true or false"),
     ],
 )
 def test_the_recipe_config_is_checked_naming_the_key_and_range(recipe_utils, override, message):
     with pytest.raises(ValueError, match=message):
-        recipe_utils.check_config(_compose("env=fetch_reach", override))
+        recipe_utils.check_config(_compose("env=fetch_reach", *override.split()))
 
 
 def test_the_default_config_and_every_preset_pass_the_check(recipe_utils):
