@@ -632,12 +632,22 @@ def test_actor_loss_adds_the_action_penalty(agent):
 
 
 def test_importance_weights_weight_the_critic_only(agent):
+    """A constant weight 0.5 halves the critic loss; per-row weights (0.1 to 1, shuffled) give
+    mean(w_i · δ_i²) with each row's own δ_i² (the authors' weighted MSE), the actor loss as
+    it was."""
     *_, loss, _, batch = agent
     plain = loss(batch.clone())
     weighted = batch.clone()
     weighted["priority_weight"] = torch.full((batch.numel(),), 0.5)
     out = loss(weighted)
     torch.testing.assert_close(out["loss_value"], 0.5 * plain["loss_value"])
+    torch.testing.assert_close(out["loss_actor"], plain["loss_actor"])
+    _, metadata = loss.loss_value(batch.clone())
+    squared_td = metadata["td_error"]  # (Q - y)² of each row, unweighted
+    rows = torch.linspace(0.1, 1.0, batch.numel())[torch.randperm(batch.numel())]
+    weighted["priority_weight"] = rows
+    out = loss(weighted)
+    torch.testing.assert_close(out["loss_value"].detach(), (rows * squared_td).mean())
     torch.testing.assert_close(out["loss_actor"], plain["loss_actor"])
 
 
