@@ -64,7 +64,10 @@ def assert_same_buffer(a, b, make_frames=None, next_id=None):
 def test_each_save_writes_only_the_new_rows_and_loads_back(tmp_path, make_frames, sampler):
     rb = buffer(100, sampler)
     manifest = None
-    for rows in fill(rb, make_frames, [2, 3]):  # 10, then 25 frames
+    written = fill(rb, make_frames, [2, 3])  # 10, then 25 frames
+    if sampler == "per":  # priorities the learner fed back, not those the frames entered with
+        rb.update_priority(torch.arange(25), torch.linspace(0.1, 5.0, 25))
+    for rows in written:
         manifest = bc.save_buffer(rb, tmp_path, rows, manifest)
     assert [(c["first"], c["stop"]) for c in manifest["chunks"]] == [(0, 10), (10, 25)]
     second = torch.load(tmp_path / "buffer" / manifest["chunks"][1]["file"], weights_only=True)
@@ -72,6 +75,11 @@ def test_each_save_writes_only_the_new_rows_and_loads_back(tmp_path, make_frames
     assert ids.tolist() == [2] * 5 + [3] * 5 + [4] * 5  # episodes 2-4 only, in order
     fresh = buffer(100, sampler)
     bc.load_buffer(fresh, tmp_path, manifest)
+    if sampler == "per":
+        slots = torch.arange(100)
+        expected = (torch.linspace(0.1, 5.0, 25) + rb.sampler._eps) ** 0.6
+        torch.testing.assert_close(fresh.sampler._sum_tree[slots][:25], expected)
+        assert fresh.sampler._sum_tree[slots].tolist() == rb.sampler._sum_tree[slots].tolist()
     assert_same_buffer(rb, fresh, make_frames, next_id=5)  # the writer's cursor came back too
 
 
