@@ -211,12 +211,12 @@ def efficiency_cell(base_runs: list[dict], arm_runs: list[dict]) -> str:
     arm's steps to it come from the same horizon (an arm's partial run cuts only its pairs)."""
     horizon = min(run["steps"][-1] for run in (*base_runs, *arm_runs))
     grid, base, _ = mean_curve(base_runs, horizon)
-    final = base[-1]
-    if not final > 0:
-        return "–"
     arm_grid, arm, _ = mean_curve(arm_runs, horizon)
+    if not (grid.size and arm_grid.size and base[-1] > 0):  # nothing evaluated by then, or 0
+        return "–"
+    final = base[-1]
     reach = steps_to_reach(arm_grid, arm, final)
-    level = f"({final:.3f} @ {horizon:.0f})"
+    level = f"({final:.3f} @ {grid[-1]:.0f})"
     if np.isnan(reach):
         return f"not reached {level}"
     return f"{steps_to_reach(grid, base, final) / reach:.2f}× {level}"

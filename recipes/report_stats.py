@@ -170,7 +170,7 @@ def arm_stats(
                 runs, arm, baseline, grid, max(budgets), last, reps
             )
     out["_grid"], out["_curves"], out["_budgets"], out["_reps"] = grid, curves, budgets, reps
-    out["_last"], out["_baseline"] = last, baseline
+    out["_last"], out["_baseline"], out["_at"] = last, baseline, at
     out["_energy_td_r"] = energy_td_at(runs, list(r_at))
     return out
 
@@ -346,9 +346,8 @@ def plot_stats(stats: dict, env: str, path: Path) -> None:
     left.set(xlabel="env steps", ylabel="IQM test success", ylim=(-0.02, 1.02), title=env)
     left.grid(alpha=0.3)
     left.legend()
-    # the scores at the largest budget: the last grid step at or before it
-    k = int(np.searchsorted(grid, max(stats["_budgets"]), side="right")) - 1
-    last = {arm: curves[arm][:, :, k] for arm in arms}
+    top = stats["_budgets"].index(max(stats["_budgets"]))
+    last = {arm: stats["_at"][arm][:, :, top] for arm in arms}  # the scores at that budget
     taus = np.linspace(0.0, 1.0, 41)
     profiles, profile_cis = rly.create_performance_profile(last, taus, reps=500)
     for arm in arms:

@@ -149,6 +149,22 @@ def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tm
     assert rows["| HER+PER"][7] == "–"
 
 
+def test_the_tables_efficiency_needs_an_evaluation_of_both_arms_by_their_common_step():
+    """HER evaluated at 2000 and 4000 steps, an arm whose run ended at 1000: nothing of HER's
+    by 1000, so no ratio ("–", not a crash); against an arm to 4000 the ratio is HER's steps
+    to its 0.4 (4000) over the arm's (2000: 0.5), labelled with the step it is read at."""
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import numpy as np
+    from report import efficiency_cell
+
+    def runs(steps, success):
+        return [{"steps": np.array(steps, float), "success": np.array(success, float)}]
+
+    her = runs([2000, 4000], [0.1, 0.4])
+    assert efficiency_cell(her, runs([1000], [0.3])) == "–"
+    assert efficiency_cell(her, runs([2000, 4000], [0.5, 0.9])) == "2.00× (0.400 @ 4000)"
+
+
 def test_epochs_may_be_given_per_env():
     sys.path.insert(0, str(ROOT / "recipes"))
     from experiments import epochs_per_env
