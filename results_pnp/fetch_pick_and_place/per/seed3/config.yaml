@@ -38,7 +38,7 @@ seed: 3
 device: auto
 threads: 1
 run_dir: /root/runs/pnp/fetch_pick_and_place/per/seed3
-resume: null
+resume: /root/runs/pnp/fetch_pick_and_place/per/seed3
 compile: false
 compile_mode: default
 precision: fp32
