@@ -32,7 +32,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from experiments import epochs_per_env  # noqa: E402
 from plot import read_scalar  # noqa: E402
-from report_stats import LABELS, reaches  # noqa: E402  (numpy only; rliable is imported on use)
+from report_stats import LABELS, first_reach  # noqa: E402  (numpy only; rliable is imported on use)
 
 ARMS = ("uniform", "ebp", "per")
 # --set: the success the tables score (``<set>/success``, ``<set>/success_at_reset``), the
@@ -109,11 +109,6 @@ def mean_curve(runs: list[dict], last_step: float) -> tuple[np.ndarray, np.ndarr
     return grid, values.mean(0), values.std(0)
 
 
-def steps_to_reach(grid: np.ndarray, curve: np.ndarray, level: float) -> float:
-    reached = np.nonzero(reaches(curve, level))[0]
-    return float(grid[reached[0]]) if reached.size else float("nan")
-
-
 def plot_curves(curves: dict, runs: dict, env: str, path: Path) -> None:
     """Mean ± std of test success over seeds against env steps, one line per arm."""
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -156,32 +151,15 @@ def report_env(
     arms = [arm for arm in ARMS if arm in runs] + sorted(set(runs) - set(ARMS))
     common = min(run["steps"][-1] for arm in arms for run in runs[arm])  # equal env steps
     curves = {arm: mean_curve(runs[arm], min(r["steps"][-1] for r in runs[arm])) for arm in arms}
-
+    algo = the_learner(env_dir, runs)  # before any file is written
     if out_dir is not None:
         (out_dir / env_dir.name).mkdir(parents=True, exist_ok=True)
         plot_curves(curves, runs, env_dir.name, out_dir / env_dir.name / "curves.png")
     base_epoch = (
         np.mean([np.median(r["epoch_s"]) for r in runs[baseline]]) if baseline in runs else np.nan
     )
-    algos = sorted({run["algo"] for arm in arms for run in runs[arm]})
-    if len(algos) > 1:
-        raise SystemExit(
-            f"{env_dir}: its runs mix learners ({', '.join(algos)}); report each apart."
-        )
-    lines = [
-        f"### {env_dir.name}" + ("" if algos == ["ddpg"] else f" (algo={algos[0]})"),
-        "",
-        f"Scored on {what}.{left}",
-        "",
-        f"Equal env steps = {common:.0f}. Sample efficiency = env steps for {base_name}'s mean "
-        "curve to reach its success at the last env step both arms have (shown as success @ "
-        "step) / env steps for the arm's mean curve to reach it (– while that success is 0).",
-        "",
-        f"| arm | seeds (status) | final success | success, last {last} evaluations | "
-        f"starting solved, last {last} | best success | success @ equal steps | "
-        f"sample efficiency vs {base_name} | s / epoch | epoch time vs {base_name} | energy-TD r |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    title = f"### {env_dir.name}" + ("" if algo == "ddpg" else f" (algo={algo})")
+    lines = [title, "", f"Scored on {what}.{left}", "", *table_head(common, base_name, last)]
     for arm in arms:
         efficiency = efficiency_cell(runs[baseline], runs[arm]) if baseline in runs else "–"
         cells = arm_cells(runs[arm], curves[arm], common, efficiency, base_epoch, last)
@@ -192,6 +170,31 @@ def report_env(
     if out_dir is not None:
         (out_dir / env_dir.name / "report.md").write_text(text)
     return text
+
+
+def the_learner(env_dir: Path, runs: dict) -> str:
+    """The ``algo.name`` every run of ``env_dir`` shares; runs of several learners are refused
+    (their table would compare learners, not samplers)."""
+    algos = sorted({run["algo"] for arm_runs in runs.values() for run in arm_runs})
+    if len(algos) > 1:
+        raise SystemExit(
+            f"{env_dir}: its runs mix learners ({', '.join(algos)}); report each apart."
+        )
+    return algos[0]
+
+
+def table_head(common: float, base_name: str, last: int) -> list[str]:
+    """The main table's preamble (equal env steps, how efficiency is read) and header rows."""
+    return [
+        f"Equal env steps = {common:.0f}. Sample efficiency = env steps for {base_name}'s mean "
+        "curve to reach its success at the last env step both arms have (shown as success @ "
+        "step) / env steps for the arm's mean curve to reach it (– while that success is 0).",
+        "",
+        f"| arm | seeds (status) | final success | success, last {last} evaluations | "
+        f"starting solved, last {last} | best success | success @ equal steps | "
+        f"sample efficiency vs {base_name} | s / epoch | epoch time vs {base_name} | energy-TD r |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
 
 
 def missing_baseline(env_dir: Path, baseline: str, runs: dict, left_out: list, what: str) -> str:
@@ -215,11 +218,11 @@ def efficiency_cell(base_runs: list[dict], arm_runs: list[dict]) -> str:
     if not (grid.size and arm_grid.size and base[-1] > 0):  # nothing evaluated by then, or 0
         return "–"
     final = base[-1]
-    reach = steps_to_reach(arm_grid, arm, final)
+    reach = first_reach(arm, arm_grid, final, never=np.nan)
     level = f"({final:.3f} @ {grid[-1]:.0f})"
     if np.isnan(reach):
         return f"not reached {level}"
-    return f"{steps_to_reach(grid, base, final) / reach:.2f}× {level}"
+    return f"{first_reach(base, grid, final) / reach:.2f}× {level}"
 
 
 def arm_cells(runs, curve, common, efficiency: str, base_epoch, last_n: int) -> list[str]:
@@ -246,7 +249,7 @@ def arm_cells(runs, curve, common, efficiency: str, base_epoch, last_n: int) -> 
         f"{np.mean(at_common):.3f} ± {np.std(at_common):.3f}",
         efficiency,
         f"{epoch_s:.1f}",
-        f"{epoch_s / base_epoch:.2f}×",
+        f"{epoch_s / base_epoch:.2f}×" if np.isfinite(base_epoch) else "–",  # no baseline run
         r,
     ]
 

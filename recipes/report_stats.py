@@ -88,11 +88,14 @@ def reaches(curve: np.ndarray, level: float) -> np.ndarray:
     return curve >= level - TIE
 
 
-def _first_reach(curve: np.ndarray, grid: np.ndarray, level: float) -> float:
-    """The first budget of ``grid`` where ``curve`` reaches ``level``; ``2 × grid[-1]`` (a
-    finite "not reached", so that bootstrap percentiles stay defined) where it never does."""
+def first_reach(curve: np.ndarray, grid: np.ndarray, level: float, never: float | None = None):
+    """The first budget of ``grid`` where ``curve`` reaches ``level`` (:func:`reaches`);
+    ``never`` where it never does, ``2 × grid[-1]`` unless told (a finite "not reached", so
+    that bootstrap percentiles stay defined)."""
     hit = np.nonzero(reaches(curve, level))[0]
-    return float(grid[hit[0]]) if hit.size else 2.0 * float(grid[-1])
+    if hit.size:
+        return float(grid[hit[0]])
+    return 2.0 * float(grid[-1]) if never is None else never
 
 
 def sample_efficiency(base: np.ndarray, arm: np.ndarray, grid: np.ndarray) -> np.ndarray:
@@ -102,9 +105,9 @@ def sample_efficiency(base: np.ndarray, arm: np.ndarray, grid: np.ndarray) -> np
     level; 0 where the arm never does (so that bootstrap percentiles stay defined)."""
     base_curve = iqm_per_budget(base)
     final = base_curve[-1]
-    arm_steps = _first_reach(iqm_per_budget(arm), grid, final)
+    arm_steps = first_reach(iqm_per_budget(arm), grid, final)
     reached = arm_steps <= grid[-1]
-    return np.array([_first_reach(base_curve, grid, final) / arm_steps if reached else 0.0])
+    return np.array([first_reach(base_curve, grid, final) / arm_steps if reached else 0.0])
 
 
 def energy_td_at(runs: dict[str, list[dict]], steps: list[float]) -> dict:
@@ -156,7 +159,7 @@ def arm_stats(
     for level in LEVELS:
 
         def reach(scores, level=level):
-            return np.array([_first_reach(iqm_per_budget(scores), grid, level)])
+            return np.array([first_reach(iqm_per_budget(scores), grid, level)])
 
         for arm in runs:
             out[arm]["reach"][level] = _runs_interval(curves[arm], reach, reps)
@@ -177,12 +180,12 @@ def arm_stats(
 
 def _rows(scores: np.ndarray) -> np.ndarray:
     """``[runs, 1]``: the run indices of ``scores``, as the array rliable resamples."""
-    return np.arange(len(scores), dtype=float)[:, None]
+    return np.arange(len(scores))[:, None]
 
 
 def _take(scores: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """The runs of ``scores`` that a resample of :func:`_rows` drew, each run whole."""
-    return scores[rows[:, 0].astype(int)]
+    return scores[rows[:, 0]]
 
 
 def _runs_interval(scores, func, reps) -> tuple[float, float, float]:

@@ -149,6 +149,29 @@ def test_report_compares_equal_epochs_and_leaves_an_undefined_ratio_undefined(tm
     assert rows["| HER+PER"][7] == "–"
 
 
+def test_without_a_her_run_the_ratios_to_her_are_dashes_and_the_rest_is_scored(tmp_path):
+    """EBP and PER runs only: each arm's own cells as ever (PER's median epoch 14 s, its final
+    success 0.25), no efficiency or epoch ratio against a HER it does not have ("–", not
+    "nan×")."""
+    results = tmp_path / "results"
+    fake_run(results, "ebp", 1, [0.0, 0.5, 0.75], epoch_s=12.0)
+    fake_run(results, "per", 1, [0.0, 0.125, 0.25], epoch_s=14.0)
+    out = subprocess.run(
+        [sys.executable, "recipes/report.py", str(results)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    rows = {line.split(" | ")[0]: line.split(" | ") for line in out.stdout.splitlines()}
+    assert "| HER" not in rows
+    per = rows["| HER+PER"]
+    assert per[2] == "0.250 ± 0.000 @ 3000" and per[8] == "14.0"
+    assert per[7] == "–" and per[9] == "–"
+    assert rows["| HER+EBP"][8] == "12.0" and rows["| HER+EBP"][9] == "–"
+
+
 def test_the_tables_efficiency_needs_an_evaluation_of_both_arms_by_their_common_step():
     """HER evaluated at 2000 and 4000 steps, an arm whose run ended at 1000: nothing of HER's
     by 1000, so no ratio ("–", not a crash); against an arm to 4000 the ratio is HER's steps

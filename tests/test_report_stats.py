@@ -184,7 +184,7 @@ def test_a_level_met_to_within_rounding_is_reached():
     """Runs of 0.84 and 0.96 have an IQM of 0.8999999999999999: IQM 0.9 is reached there."""
     curve = report_stats.iqm_per_budget(np.array([[[0.5, 0.84]], [[0.5, 0.96]]]))
     assert curve[1] != 0.9  # the rounding this is about
-    assert report_stats._first_reach(curve, np.array([1000.0, 2000.0]), 0.9) == 2000.0
+    assert report_stats.first_reach(curve, np.array([1000.0, 2000.0]), 0.9) == 2000.0
 
 
 def test_energy_td_r_at_given_steps_per_run():
