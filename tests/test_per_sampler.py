@@ -272,3 +272,31 @@ def test_priorities_loaded_before_the_trees_move_to_the_storages_device_are_kept
         assert buffer.sampler._min_tree.query(0, 12) == 0.5
     assert resumed.sampler.device == torch.device("cpu:0")  # moved once, then left be
     assert set(resumed.sample(256)["index"].tolist()) == set(range(12))
+
+
+def test_the_trees_move_once_though_they_name_their_device_another_way(
+    make_frames, reward_fn, monkeypatch
+):
+    """A tree built for ``cuda`` may name its device ``cuda:0``; stood in for by trees on
+    ``cpu:0`` (asked for by the storage) that report ``cpu``. The trees move at the first
+    write and are left be after it: five writes, one rebuild, and the priorities fed back
+    between the writes are kept (a rebuild at every write copied the whole tree each time)."""
+    monkeypatch.setattr(
+        PrioritizedSampler,
+        "_tree_device_from_storage",
+        lambda self, storage: None if storage is None else torch.device("cpu:0"),
+    )
+    monkeypatch.setattr(PrioritizedSampler, "device", property(lambda self: torch.device("cpu")))
+    rebuilds = []
+    rebuild = HindsightPERSampler._rebuild_trees
+    monkeypatch.setattr(
+        HindsightPERSampler, "_rebuild_trees", lambda self: rebuilds.append(1) or rebuild(self)
+    )
+    sampler = HindsightPERSampler(reward_fn, max_capacity=20, alpha=1.0, beta=0.5, eps=0.0)
+    rb = _rb(sampler, 20)
+    rb.extend(make_frames([[4]]))
+    rb.update_priority(torch.arange(4), torch.tensor([0.25, 0.5, 0.75, 2.0]))
+    for episode in range(1, 5):
+        rb.extend(make_frames([[4]], first_id=episode))
+    assert len(rebuilds) == 1
+    assert _tree(rb, 20) == [0.25, 0.5, 0.75, 2.0] + [2.0] * 16  # later episodes at the max

@@ -213,9 +213,12 @@ class HindsightPERSampler(_Hindsight, PrioritizedSampler):
     def _maybe_init_from_storage(self, storage: Storage | None) -> None:
         # TorchRL's own moves the trees to a CUDA storage's device by making new, empty ones:
         # priorities loaded (resume) or written before the first write to that storage would
-        # be lost, so the new trees take the old ones' values
+        # be lost, so the new trees take the old ones' values. Compared with the device asked
+        # for (``_device``, which TorchRL's ``_tree_device_from_storage`` returns once set), not
+        # with the trees' own name for it: a tree naming ``cuda`` as ``cuda:0`` would be
+        # rebuilt, a whole-capacity copy, at every write
         device = self._tree_device_from_storage(storage)
-        if device is not None and device != self.device:
+        if device is not None and device != self._device:
             self._device = device
             self._rebuild_trees()
 
