@@ -188,6 +188,10 @@ def run(jobs: list[Job], parallel: int) -> int:
             if holder is not None:  # another chain (or a terminal) runs it now: leave it be
                 print(f"skipped:  {job.name} (run_dir {job.run_dir} is in use by process {holder})")
                 continue
+            if epochs_done(job.run_dir) >= job.epochs:  # another runner finished it meanwhile
+                print(f"finished: {job.name}")
+                export(job, "finished")
+                continue
             command = command_for(job)
             job.run_dir.parent.mkdir(parents=True, exist_ok=True)
             log = (job.run_dir.parent / f"{job.run_dir.name}.log").open("a")

@@ -392,6 +392,47 @@ WAITING_JOB = (
 )
 
 
+def test_a_job_another_runner_finished_meanwhile_is_not_started_again(tmp_path):
+    """Two runners (lanes) over the same run dirs: while this one runs ``uniform``, another
+    finishes ``ebp`` (stood in for by ``uniform``'s command writing ``ebp``'s last
+    checkpoint). ``ebp`` is then reported finished and never started (the recipe refused the
+    resume of a finished run, and its summary, a finished run's, read ``crashed`` with one
+    command more)."""
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    finished = runs / "fetch_reach/ebp/seed1"
+    summary = {"commands": ["python recipes/ddpg_her_ebp.py env=fetch_reach"], "status": "finished"}
+    (results / "fetch_reach/ebp/seed1").mkdir(parents=True)
+    (results / "fetch_reach/ebp/seed1/summary.json").write_text(json.dumps(summary))
+    finish_other = (
+        "import pathlib, sys, torch\n"
+        "pathlib.Path(sys.argv[1]).mkdir(parents=True)\n"
+        "torch.save({'progress': {'epoch': 3}}, sys.argv[1] + '/checkpoint.pt')\n"
+    )
+    driver = (
+        "import sys\n"
+        f"sys.path.insert(0, {str(ROOT / 'recipes')!r})\n"
+        "import experiments\n"
+        f"experiments.command_for = lambda job: [sys.executable, '-c', {finish_other!r}, "
+        f"{str(finished)!r}] if job.arm == 'uniform' else [sys.executable, '-c', 'exit(3)']\n"
+        "jobs = [experiments.Job('fetch_reach', arm, 1, 3, "
+        f"runs=experiments.Path({str(runs)!r}), results=experiments.Path({str(results)!r})) "
+        "for arm in ('uniform', 'ebp')]\n"
+        "sys.exit(experiments.run(jobs, parallel=1))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", driver], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert [line.split()[:2] for line in out.stdout.splitlines()] == [
+        ["start:", "fetch_reach/uniform/seed1"],
+        ["stopped:", "fetch_reach/uniform/seed1"],  # the stand-in left no checkpoint of its own
+        ["finished:", "fetch_reach/ebp/seed1"],
+    ]
+    kept = json.loads((results / "fetch_reach/ebp/seed1/summary.json").read_text())
+    assert kept["status"] == "finished" and kept["epochs_done"] == 3
+    assert kept["commands"] == summary["commands"]
+
+
 @pytest.mark.parametrize("signum", [2, 15])  # SIGINT, SIGTERM
 def test_a_stopped_runner_stops_its_jobs_starts_no_more_and_exits_non_zero(tmp_path, signum):
     """Stopped while two of three jobs run, the runner passes Ctrl-C to both, starts none of the
