@@ -164,11 +164,15 @@ def run(jobs: list[Job], parallel: int) -> int:
     """Run the unfinished ``jobs``, ``parallel`` at a time; Ctrl-C or SIGTERM stops them (each
     checkpoints) and starts no more. The exit code: 1 if a job crashed, else 128 + the signal
     if stopped (130 for Ctrl-C), else 0."""
+
+    def finished(job: Job) -> None:
+        print(f"finished: {job.name}")
+        export(job, "finished")
+
     todo = [job for job in jobs if epochs_done(job.run_dir) < job.epochs]
     for job in jobs:
         if job not in todo:
-            print(f"finished: {job.name}")
-            export(job, "finished")
+            finished(job)
     running: dict[str, tuple[Job, subprocess.Popen]] = {}
     stopping = 0  # the signal that stopped the runner, once one has
 
@@ -189,8 +193,7 @@ def run(jobs: list[Job], parallel: int) -> int:
                 print(f"skipped:  {job.name} (run_dir {job.run_dir} is in use by process {holder})")
                 continue
             if epochs_done(job.run_dir) >= job.epochs:  # another runner finished it meanwhile
-                print(f"finished: {job.name}")
-                export(job, "finished")
+                finished(job)
                 continue
             command = command_for(job)
             job.run_dir.parent.mkdir(parents=True, exist_ok=True)

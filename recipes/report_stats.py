@@ -88,7 +88,9 @@ def reaches(curve: np.ndarray, level: float) -> np.ndarray:
     return curve >= level - TIE
 
 
-def first_reach(curve: np.ndarray, grid: np.ndarray, level: float, never: float | None = None):
+def first_reach(
+    curve: np.ndarray, grid: np.ndarray, level: float, never: float | None = None
+) -> float:
     """The first budget of ``grid`` where ``curve`` reaches ``level`` (:func:`reaches`);
     ``never`` where it never does, ``2 × grid[-1]`` unless told (a finite "not reached", so
     that bootstrap percentiles stay defined)."""
